@@ -1,0 +1,220 @@
+"""ClassKnnConfig: the CLASS policy (DTW pair cache -> soft-InfoNCE pretraining -> kNN action retrieval).
+
+Defaults are the paper's shared values (Appendix C, Table "Shared hyperparameters for CLASS"). The values
+the paper tunes per task are (Table "Task-specific hyperparameters for CLASS"; tau_nn homogeneous /
+heterogeneous):
+
+| task           | pair_quantile (Top K) | epochs | tau_nn        |
+|----------------|-----------------------|--------|---------------|
+| Square         | 0.025                 | 50     | 0.01 / 0.02   |
+| Three-Stack    | 0.010                 | 10     | 0.01 / 0.02   |
+| Aloha-Transfer | 0.025                 | 50     | 0.01 / 0.02   |
+| LIBERO-Object  | 0.025                 | 50     | 0.01 / 0.02   |
+| Push-T         | 0.015                 | 100    | 0.001 / 0.002 |
+| real robot     | 0.025                 | 50     | 0.02          |
+
+End-effector tasks with a 6-D rotation scale those dims by 0.5 before DTW (`dtw_scale`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import OptimizerConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION
+
+
+@OptimizerConfig.register_subclass("lars")
+@dataclass
+class LarsConfig(OptimizerConfig):
+    """LARS (layer-wise adaptive rate scaling), the paper's optimizer, via timm's implementation."""
+
+    lr: float = 0.4
+    momentum: float = 0.9
+    weight_decay: float = 1e-6
+    trust_coeff: float = 0.001
+    eps: float = 1e-8
+    grad_clip_norm: float = 0.5
+
+    def build(self, params) -> torch.optim.Optimizer:
+        from timm.optim import Lars
+
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        return Lars(params, **kwargs)
+
+
+PAIR_MODES = ("precomputed", "online")
+
+
+@PreTrainedConfig.register_subclass("class_knn")
+@dataclass
+class ClassKnnConfig(PreTrainedConfig):
+    """CLASS with non-parametric (kNN) evaluation.
+
+    Pair cache:
+        dtw_horizon: length of the future action window compared by DTW (the paper's 16).
+        pair_quantile: global quantile K: the floor(K * P) closest of all P frame pairs are positives.
+        dtw_scale: optional per-action-dimension factor applied before DTW (e.g. 0.5 on 6-D rotation dims).
+        pair_mode: "precomputed" (the exact on-disk cache) or "online" (DTW of each batch on the fly, the
+            threshold and CDF estimated from `online_sample_size` sampled frames; paper Appendix B).
+        pair_engine: engine of the precomputed cache ("auto" picks the fastest exact one available).
+        pair_cache_dir: where the cache lives (default: `<dataset root>/class_pairs`).
+    Encoder:
+        ResNet-18 with GroupNorm and a spatial softmax per camera (shared weights across cameras), ImageNet
+        initialised unless `pretrained_backbone_weights=None`; random crop (`crop_ratio` of the image) and
+        Gaussian noise (`noise_std`, in normalised pixel units) in training, center crop otherwise.
+        Datasets without cameras get a small MLP over the state instead (`state_feature_dim` outputs).
+        `encoder_path`: start from an exported CLASS encoder (a local folder or a Hub repo id).
+    Pretraining: soft InfoNCE with `temperature`, LARS + cosine schedule, EMA of the encoder.
+    kNN: `k_nn` neighbours by cosine similarity, softmax(cos / `tau_nn`) weights over their chunks.
+    Bank: `bank_size` rows (one per training frame); set from the dataset when a policy is built for
+        training, read back from config.json when a checkpoint is loaded.
+    """
+
+    n_obs_steps: int = 1
+    chunk_size: int = 16
+    n_action_steps: int = 16
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Pair cache.
+    dtw_horizon: int = 16
+    pair_quantile: float = 0.025
+    dtw_scale: list[float] | None = None
+    pair_mode: str = "precomputed"
+    pair_engine: str = "auto"
+    pair_cache_dir: str | None = None
+    online_sample_size: int = 2048
+
+    # Encoder.
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = "ResNet18_Weights.IMAGENET1K_V1"
+    use_group_norm: bool = True
+    spatial_softmax_num_keypoints: int = 32
+    resize_shape: tuple[int, int] | None = None
+    crop_ratio: float = 0.9
+    noise_std: float = 0.05
+    state_hidden_dim: int = 256
+    state_feature_dim: int = 64
+    encoder_path: str | None = None
+
+    # Pretraining.
+    temperature: float = 0.05
+    optimizer_lr: float = 0.4
+    optimizer_momentum: float = 0.9
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 0.5
+    scheduler_warmup_steps: int = 500
+    use_ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+
+    # Retrieval.
+    k_nn: int = 64
+    tau_nn: float = 0.01
+    use_state_in_keys: bool = True
+    bank_size: int = 0
+    bank_batch_size: int = 64
+    bank_num_workers: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.pair_quantile < 1.0:
+            raise ValueError(f"pair_quantile must lie strictly between 0 and 1, got {self.pair_quantile}.")
+        if self.pair_mode not in PAIR_MODES:
+            raise ValueError(f"pair_mode must be one of {PAIR_MODES}, got {self.pair_mode!r}.")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})."
+            )
+        if not 0.0 < self.crop_ratio <= 1.0:
+            raise ValueError(f"crop_ratio must be in (0, 1], got {self.crop_ratio}.")
+        if self.k_nn < 1 or self.tau_nn <= 0 or self.temperature <= 0:
+            raise ValueError("k_nn must be >= 1 and tau_nn, temperature > 0.")
+        if not self.vision_backbone.startswith("resnet"):
+            raise ValueError(f"vision_backbone must be a torchvision ResNet, got {self.vision_backbone!r}.")
+
+    def get_optimizer_preset(self) -> LarsConfig:
+        return LarsConfig(
+            lr=self.optimizer_lr,
+            momentum=self.optimizer_momentum,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig:
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
+
+    def validate_features(self) -> None:
+        if self.action_feature is None:
+            raise ValueError(
+                f"CLASS needs an '{ACTION}' feature (it learns from action sequences), but the dataset provides "
+                f"only {sorted(self.input_features)}. Record or convert the dataset with actions."
+            )
+        if not self.image_features and self.robot_state_feature is None:
+            raise ValueError("CLASS needs at least one camera ('observation.images.*') or 'observation.state'.")
+        shapes = {ft.shape for ft in self.image_features.values()}
+        if len(shapes) > 1:
+            raise ValueError(
+                f"All cameras must share one shape (one shared encoder); got {dict(self.image_features)}. "
+                "Set --policy.resize_shape=H,W ... or resize the dataset."
+            )
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) that the backbone sees after resizing (before cropping)."""
+        c, h, w = next(iter(self.image_features.values())).shape
+        return (c, *self.resize_shape) if self.resize_shape else (c, h, w)
+
+    @property
+    def crop_shape(self) -> tuple[int, int]:
+        _, h, w = self.image_shape
+        return max(1, round(h * self.crop_ratio)), max(1, round(w * self.crop_ratio))
+
+    @property
+    def feature_dim(self) -> int:
+        """Dimension of the encoder's output z (all cameras concatenated, or the state MLP)."""
+        if self.image_features:
+            return len(self.image_features) * 2 * self.spatial_softmax_num_keypoints
+        return self.state_feature_dim
+
+    @property
+    def state_dim(self) -> int:
+        return self.robot_state_feature.shape[0] if self.robot_state_feature is not None else 0
+
+    @property
+    def key_dim(self) -> int:
+        """Dimension of the bank's keys: z, plus the normalised state when `use_state_in_keys`."""
+        return self.feature_dim + (self.state_dim if self.use_state_in_keys else 0)
+
+    @property
+    def action_dim(self) -> int:
+        return self.action_feature.shape[0]
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int] | None:
+        # Only the online mode compares the batch's own action windows.
+        return list(range(self.dtw_horizon)) if self.pair_mode == "online" else None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    @property
+    def visual_feature_keys(self) -> list[str]:
+        return [k for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL]

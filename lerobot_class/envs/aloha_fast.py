@@ -1,0 +1,188 @@
+"""gym_aloha envs that render only the cameras a policy actually consumes.
+
+Stock gym_aloha tasks render three 480x640 cameras (``top``, ``angle``, ``front_close``) on every
+step, but the gymnasium env only returns ``top``. With software rendering that is ~0.1 s per
+camera, so two thirds of each step is wasted. The classes here reuse gym_aloha's env and tasks
+unchanged except for ``get_observation``, which renders only the requested cameras, so physics,
+rewards, ``agent_pos`` and the pixels of the rendered cameras stay identical to the stock env.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Any
+
+import gymnasium
+import numpy as np
+from dm_control import mujoco
+from dm_control.rl import control
+from gym_aloha.constants import ASSETS_DIR, DT, JOINTS
+from gym_aloha.env import AlohaEnv
+from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
+from gymnasium import spaces
+
+logger = logging.getLogger(__name__)
+
+#: Cameras defined in gym_aloha's scene and arm XMLs.
+KNOWN_CAMERAS: tuple[str, ...] = ("top", "angle", "front_close", "left_pillar", "right_pillar", "left_wrist",
+                                  "right_wrist")
+
+#: gymnasium task name -> (gym_aloha internal task name, joint-space XML file, task class).
+_TASKS: dict[str, tuple[str, str, type]] = {
+    "AlohaTransferCube-v0": ("transfer_cube", "bimanual_viperx_transfer_cube.xml", TransferCubeTask),
+    "AlohaInsertion-v0": ("insertion", "bimanual_viperx_insertion.xml", InsertionTask),
+}
+
+#: Registered fast ids, keyed by the stock task name.
+FAST_ENV_IDS: dict[str, str] = {
+    "AlohaTransferCube-v0": "lerobot_class/AlohaTransferCubeFast-v0",
+    "AlohaInsertion-v0": "lerobot_class/AlohaInsertionFast-v0",
+}
+
+# Same episode limit as gym_aloha's own registration, so `gymnasium.make` defaults match.
+_STOCK_MAX_EPISODE_STEPS = 300
+
+
+class _CameraSubsetMixin:
+    """Overrides a gym_aloha task's ``get_observation`` to render a chosen subset of cameras.
+
+    Everything except the image dict comes from the task's own static getters, so the state part of
+    the observation cannot drift from the stock task.
+    """
+
+    cameras: tuple[str, ...]
+    image_height: int
+    image_width: int
+
+    def get_observation(self, physics: mujoco.Physics) -> collections.OrderedDict:
+        obs = collections.OrderedDict()
+        obs["qpos"] = self.get_qpos(physics)  # type: ignore[attr-defined]
+        obs["qvel"] = self.get_qvel(physics)  # type: ignore[attr-defined]
+        obs["env_state"] = self.get_env_state(physics)  # type: ignore[attr-defined]
+        obs["images"] = {
+            cam: physics.render(height=self.image_height, width=self.image_width, camera_id=cam)
+            for cam in self.cameras
+        }
+        return obs
+
+
+def _make_task(task_cls: type, cameras: tuple[str, ...], height: int, width: int) -> Any:
+    """Instantiates a camera-subset subclass of a gym_aloha joint-space task."""
+    fast_cls = type(f"Fast{task_cls.__name__}", (_CameraSubsetMixin, task_cls), {})
+    task = fast_cls()
+    task.cameras = cameras
+    task.image_height = height
+    task.image_width = width
+    return task
+
+
+class FastAlohaEnv(AlohaEnv):
+    """gym_aloha ``AlohaEnv`` whose task renders only ``cameras``.
+
+    With ``cameras=("top",)`` (the default) observations, spaces, rewards and ``info`` match the stock
+    env exactly. Extra cameras appear next to ``top`` (under ``pixels`` for ``pixels_agent_pos``).
+    ``obs_type="agent_pos"`` (not in stock gym_aloha) renders nothing and returns ``{"agent_pos": ...}``:
+    the fastest way to check whether a joint trajectory succeeds.
+    Images are rendered at ``observation_height x observation_width``; stock gym_aloha always renders
+    480x640 whatever those are set to, so the two agree only at the default size.
+    """
+
+    def __init__(self, task: str, cameras: tuple[str, ...] | list[str] = ("top",), **kwargs: Any) -> None:
+        cameras = tuple(cameras)
+        obs_type = kwargs.get("obs_type", "pixels")
+        if obs_type == "agent_pos":
+            cameras = ()
+        elif not cameras:
+            raise ValueError(f"obs_type={obs_type!r} needs at least one camera; use obs_type='agent_pos'")
+        unknown = [c for c in cameras if c not in KNOWN_CAMERAS]
+        if unknown:
+            raise ValueError(f"Unknown camera(s) {unknown}; known: {KNOWN_CAMERAS}")
+        if len(set(cameras)) != len(cameras):
+            raise ValueError(f"Duplicate cameras in {cameras}")
+        # AlohaEnv.__init__ builds the task via _make_env_task, which needs these attributes.
+        self.cameras = cameras
+        self._image_size = (kwargs.get("observation_height", 480), kwargs.get("observation_width", 640))
+        super().__init__(task, **kwargs)
+        self.observation_space = self._build_observation_space()
+
+    def _build_observation_space(self) -> spaces.Dict:
+        # Same bounds and dtype as gym_aloha's pixels_agent_pos definition.
+        agent_pos = spaces.Box(low=-1000.0, high=1000.0, shape=(len(JOINTS),), dtype=np.float64)
+        if self.obs_type == "agent_pos":
+            return spaces.Dict({"agent_pos": agent_pos})
+        if self.obs_type not in ("pixels", "pixels_agent_pos"):
+            raise NotImplementedError(self.obs_type)
+        height, width = self._image_size
+        images = spaces.Dict(
+            {
+                cam: spaces.Box(low=0, high=255, shape=(height, width, 3), dtype=np.uint8)
+                for cam in self.cameras
+            }
+        )
+        if self.obs_type == "pixels":
+            return images
+        return spaces.Dict(
+            {
+                "pixels": images,
+                "agent_pos": agent_pos,
+            }
+        )
+
+    def _make_env_task(self, task_name: str) -> control.Environment:
+        by_internal = {internal: (xml, cls) for internal, xml, cls in _TASKS.values()}
+        if task_name not in by_internal:
+            raise NotImplementedError(f"FastAlohaEnv supports {sorted(by_internal)}, got {task_name!r}")
+        xml, task_cls = by_internal[task_name]
+        physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / xml))
+        task = _make_task(task_cls, self.cameras, *self._image_size)
+        # Same construction as gym_aloha: the time limit is left to gymnasium's TimeLimit wrapper.
+        return control.Environment(
+            physics, task, float("inf"), control_timestep=DT, n_sub_steps=None, flat_observation=False
+        )
+
+    def _format_raw_obs(self, raw_obs: dict) -> dict:
+        if self.obs_type == "agent_pos":
+            return {"agent_pos": raw_obs["qpos"]}
+        images = {cam: raw_obs["images"][cam].copy() for cam in self.cameras}
+        if self.obs_type == "pixels":
+            return images
+        if self.obs_type == "pixels_agent_pos":
+            return {"pixels": images, "agent_pos": raw_obs["qpos"]}
+        raise NotImplementedError(self.obs_type)
+
+
+def register_fast_aloha_envs() -> None:
+    """Registers the fast envs as gymnasium ids (idempotent), e.g. ``lerobot_class/AlohaTransferCubeFast-v0``."""
+    for stock_name, fast_id in FAST_ENV_IDS.items():
+        if fast_id in gymnasium.registry:
+            continue
+        gymnasium.register(
+            id=fast_id,
+            entry_point=f"{__name__}:FastAlohaEnv",
+            max_episode_steps=_STOCK_MAX_EPISODE_STEPS,
+            nondeterministic=True,  # mirrors gym_aloha's registration
+            kwargs={"obs_type": "pixels", "task": _TASKS[stock_name][0], "cameras": ("top",)},
+        )
+        logger.debug("Registered %s", fast_id)
+
+
+def make_aloha_env(
+    task: str = "AlohaTransferCube-v0",
+    cameras: tuple[str, ...] = ("top",),
+    obs_type: str = "pixels_agent_pos",
+    **kwargs: Any,
+) -> gymnasium.Env:
+    """Drop-in for ``gymnasium.make("gym_aloha/" + task, obs_type=obs_type, **kwargs)`` that renders only ``cameras``.
+
+    ``kwargs`` go to ``gymnasium.make`` (e.g. ``max_episode_steps=400`` as LeRobot uses, ``render_mode``).
+    """
+    task = task.removeprefix("gym_aloha/")
+    if task not in FAST_ENV_IDS:
+        raise ValueError(f"Unsupported task {task!r}; supported: {sorted(FAST_ENV_IDS)}")
+    register_fast_aloha_envs()
+    return gymnasium.make(FAST_ENV_IDS[task], obs_type=obs_type, cameras=tuple(cameras), **kwargs)
+
+
+# Importing the module is enough to make the ids available (LeRobot imports an env's package by name).
+register_fast_aloha_envs()

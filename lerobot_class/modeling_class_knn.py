@@ -1,0 +1,277 @@
+"""ClassKnnPolicy: `forward` is CLASS pretraining, `select_action` is kNN retrieval over the bank.
+
+The policy composes the stages and holds no math of its own: pairs (the DTW cache, looked up by the
+batch's frame `index`) -> loss (soft InfoNCE) on the encoder; the EMA encoder -> bank -> retrieval.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+from safetensors.torch import load_file
+from torch import Tensor
+
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.processor import NormalizerProcessorStep, TransitionKey, create_transition
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+from .configuration_class_knn import ClassKnnConfig
+from .data import DatasetActions, read_dataset_actions
+from .encoder import EmaCopy, ObservationEncoder
+from .loss import soft_info_nce
+from .pairs.cache import load_or_build_pairs
+from .pairs.lookup import PairLookup
+from .retrieval import knn_action_chunk
+
+logger = logging.getLogger(__name__)
+
+BANK_KEYS = ("bank_keys", "bank_chunks", "bank_built")
+
+
+def _main_process_first():
+    """Context in which rank 0 runs first and the other ranks wait (a no-op without accelerate/DDP)."""
+    from accelerate import PartialState
+
+    return PartialState().main_process_first()
+
+
+class ClassKnnPolicy(PreTrainedPolicy):
+    config_class = ClassKnnConfig
+    name = "class_knn"
+
+    def __init__(
+        self,
+        config: ClassKnnConfig,
+        dataset_stats: dict[str, dict[str, Tensor]] | None = None,
+        dataset_meta: Any | None = None,
+        **kwargs: Any,
+    ):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.encoder = ObservationEncoder(config)
+        if config.encoder_path:
+            from .export import load_encoder_weights
+
+            load_encoder_weights(self.encoder, config.encoder_path, config)
+        self.ema = EmaCopy(self.encoder, config.ema_power, config.ema_max_decay) if config.use_ema else None
+
+        self._dataset_meta = dataset_meta
+        self._dataset_stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+        if dataset_meta is not None:
+            config.bank_size = int(dataset_meta.total_frames)
+        n, t, a = config.bank_size, config.chunk_size, config.action_dim
+        self.register_buffer("bank_keys", torch.zeros(n, config.key_dim))
+        self.register_buffer("bank_chunks", torch.zeros(n, t, a))
+        self.register_buffer("bank_built", torch.zeros((), dtype=torch.bool))
+        self._bank_stale = True  # set by every optimizer step, cleared by refresh_bank()
+
+        self._frames: DatasetActions | None = None
+        self._lookup: PairLookup | None = None
+        if dataset_meta is not None:
+            self._prepare_pairs(dataset_meta)
+        self.reset()
+
+    # ----------------------------------------------------------------------------------------- pairs
+    def _normalized_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Actions through the same LeRobot normalizer the preprocessor applies (min-max to [-1, 1])."""
+        if self._dataset_stats is None:
+            raise ValueError("Dataset stats are required to normalise actions for the pair cache.")
+        step = NormalizerProcessorStep(
+            features={ACTION: self.config.action_feature},
+            norm_map=self.config.normalization_mapping,
+            stats=self._dataset_stats,
+        )
+        out = step(create_transition(action=torch.from_numpy(actions).float()))[TransitionKey.ACTION]
+        return out.double().numpy()
+
+    def _prepare_pairs(self, meta: Any) -> None:
+        """Load (or build on rank 0, then load everywhere) the DTW pair cache of the training dataset."""
+        self._frames = read_dataset_actions(meta.root)
+        if self.config.pair_mode == "online":
+            from .pairs.online import OnlinePairs
+
+            self._online = OnlinePairs.from_sample(
+                self._normalized_actions(self._frames.action),
+                self._frames.episode_index,
+                horizon=self.config.dtw_horizon,
+                quantile=self.config.pair_quantile,
+                scale=self.config.dtw_scale,
+                sample_size=self.config.online_sample_size,
+            )
+            return
+        cache_dir = Path(self.config.pair_cache_dir) if self.config.pair_cache_dir else Path(meta.root) / "class_pairs"
+        path = cache_dir / f"pairs-h{self.config.dtw_horizon}-q{self.config.pair_quantile:g}.npz"
+        scale = np.asarray(self.config.dtw_scale, dtype=np.float64) if self.config.dtw_scale else None
+        actions = self._normalized_actions(self._frames.action)
+        with _main_process_first():
+            pairs = load_or_build_pairs(
+                path,
+                actions,
+                self._frames.episode_index,
+                horizon=self.config.dtw_horizon,
+                quantile=self.config.pair_quantile,
+                scale=scale,
+                engine=self.config.pair_engine,
+            )
+        self._lookup = PairLookup(pairs)
+
+    def batch_weights(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, B) soft positive weights of the batch, from the cache via the batch's frame `index`."""
+        if self.config.pair_mode == "online":
+            return self._online.weights(batch[ACTION]).to(batch[ACTION].device)
+        if self._lookup is None or self._frames is None:
+            raise RuntimeError(
+                "This policy was not built on a dataset, so it has no pair cache: CLASS pretraining needs "
+                "`make_policy(cfg, ds_meta=...)` (as lerobot-train does)."
+            )
+        if "index" not in batch:
+            raise KeyError("CLASS pretraining needs the batch's frame 'index' (LeRobotDataset provides it).")
+        rows = self._frames.rows(batch["index"].detach().cpu().numpy().reshape(-1))
+        return torch.from_numpy(self._lookup.weights(rows)).to(batch["index"].device)
+
+    # -------------------------------------------------------------------------------------- training
+    def get_optim_params(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.encoder.parameters() if p.requires_grad]
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        w = self.batch_weights(batch)
+        z = self.encoder(batch, augment=self.training)
+        loss, stats = soft_info_nce(z, w, self.config.temperature)
+        return loss, {"contrastive_loss": float(loss.detach()), **stats}
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step: EMA update; the bank is now stale."""
+        if self.ema is not None:
+            self.ema.update(self.encoder)
+        self._bank_stale = True
+
+    # ------------------------------------------------------------------------------------------ bank
+    @property
+    def acting_encoder(self) -> torch.nn.Module:
+        return self.ema if self.ema is not None else self.encoder
+
+    @torch.no_grad()
+    def embed(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, key_dim) L2-normalised query keys of a preprocessed batch (EMA encoder, no augmentation)."""
+        z = self.acting_encoder(batch, augment=False)
+        if self.config.image_features:
+            z = F.normalize(z, dim=-1)
+        parts = [z]
+        if self.config.use_state_in_keys and self.config.state_dim:
+            parts.append(batch[OBS_STATE].to(z.dtype))
+        return F.normalize(torch.cat(parts, dim=-1), dim=-1)
+
+    def refresh_bank(self, dataset=None, preprocessor=None, progress: bool = True) -> None:
+        """Re-encode every frame of the training dataset (or `dataset`) into the bank."""
+        from .bank import bank_dataset, build_bank
+        from .processor_class_knn import make_class_knn_pre_post_processors
+
+        if dataset is None:
+            if self._dataset_meta is None:
+                raise RuntimeError("No dataset to build the bank from: pass one (see `lerobot-class bank`).")
+            meta = self._dataset_meta
+            dataset = bank_dataset(meta.repo_id, meta.root, meta.fps, self.config.chunk_size)
+        if preprocessor is None:
+            preprocessor, _ = make_class_knn_pre_post_processors(self.config, self._dataset_stats)
+        device = self.bank_keys.device
+        was_training = self.training
+        self.eval()
+        try:
+            keys, chunks = build_bank(
+                self.embed,
+                dataset,
+                preprocessor,
+                batch_size=self.config.bank_batch_size,
+                num_workers=self.config.bank_num_workers,
+                progress=progress,
+            )
+        finally:
+            self.train(was_training)
+        self.config.bank_size = len(keys)
+        self.bank_keys = keys.to(device)
+        self.bank_chunks = chunks.to(device)
+        self.bank_built = torch.ones((), dtype=torch.bool, device=device)
+        self._bank_stale = False
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        # Every checkpoint lerobot-train writes is directly evaluable: the bank is re-encoded first.
+        if self._dataset_meta is not None and (self._bank_stale or not bool(self.bank_built)):
+            self.refresh_bank()
+            if state_dict is not None:
+                state_dict = {**state_dict, **{k: getattr(self, k) for k in BANK_KEYS}}
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """Load weights; a bank of another size (a new training dataset) is dropped, to be rebuilt."""
+        state = load_file(model_file, device="cpu")
+        own = model.state_dict()
+        if state.get("bank_keys") is not None and state["bank_keys"].shape != own["bank_keys"].shape:
+            logger.info("Checkpoint bank has %d rows, this dataset %d: it will be rebuilt.",
+                        state["bank_keys"].shape[0], own["bank_keys"].shape[0])
+            for k in BANK_KEYS:
+                state.pop(k, None)
+        missing, unexpected = model.load_state_dict(state, strict=strict)
+        if missing or unexpected:
+            logger.warning("Missing keys: %s; unexpected keys: %s", missing, unexpected)
+        model.to(map_location)
+        model._bank_stale = not bool(model.bank_built)
+        return model
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, require_bank: bool | None = None, **kwargs):
+        """Load a checkpoint; acting from it (no dataset given) requires a non-empty, built bank."""
+        policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        if require_bank is None:
+            require_bank = kwargs.get("dataset_meta") is None
+        if require_bank:
+            policy.check_bank(source=str(pretrained_name_or_path))
+        return policy
+
+    def check_bank(self, source: str = "this policy") -> None:
+        if self.config.bank_size == 0 or self.bank_keys.shape[0] == 0:
+            raise ValueError(f"{source} has an empty kNN bank (bank_size=0): rebuild it with `lerobot-class bank`.")
+        if not bool(self.bank_built):
+            raise ValueError(
+                f"{source} has no kNN bank in its weights (missing or never built). Rebuild it with "
+                f"`lerobot-class bank --policy.path={source} --dataset.repo_id=...`."
+            )
+
+    # ---------------------------------------------------------------------------------------- acting
+    def reset(self) -> None:
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+
+    def _check_cameras(self, batch: dict[str, Tensor]) -> None:
+        expected = set(self.config.image_features)
+        provided = {k for k in batch if k.startswith("observation.image")}
+        if not expected.issubset(provided):
+            raise ValueError(
+                f"Camera keys differ from training: the policy was trained on {sorted(expected)}, the "
+                f"observation provides {sorted(provided)}. Rename them (--rename_map) or rebuild the bank "
+                "on matching data."
+            )
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        """(B, chunk_size, A) normalised actions: kNN retrieval of the query's nearest bank frames."""
+        self._check_cameras(batch)
+        if self._dataset_meta is not None and self._bank_stale:
+            self.refresh_bank(progress=False)  # acting during training (e.g. lerobot-train's env eval)
+        self.check_bank()
+        query = self.embed(batch)
+        return knn_action_chunk(query, self.bank_keys, self.bank_chunks, self.config.k_nn, self.config.tau_nn)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        if len(self._action_queue) == 0:
+            chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()
+
