@@ -12,11 +12,10 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
-from torch import Tensor
-from tqdm.auto import tqdm
-
 from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION
+from torch import Tensor
+from tqdm.auto import tqdm
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +35,9 @@ def build_bank(
     progress: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """Encode every frame of `dataset`: returns keys (N, D) and normalised chunks (N, T, A) on the CPU."""
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers
+    )
     keys, chunks, seen = [], [], []
     for batch in tqdm(loader, desc="Building the kNN bank", disable=not progress, unit="batch"):
         seen.append(batch["index"])

@@ -21,7 +21,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import torch
-
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import OptimizerConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
@@ -163,7 +162,9 @@ class ClassKnnConfig(PreTrainedConfig):
                 f"only {sorted(self.input_features)}. Record or convert the dataset with actions."
             )
         if not self.image_features and self.robot_state_feature is None:
-            raise ValueError("CLASS needs at least one camera ('observation.images.*') or 'observation.state'.")
+            raise ValueError(
+                "CLASS needs at least one camera ('observation.images.*') or 'observation.state'."
+            )
         shapes = {ft.shape for ft in self.image_features.values()}
         if len(shapes) > 1:
             raise ValueError(

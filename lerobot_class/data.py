@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.dataset as pads
-
 from lerobot.utils.constants import ACTION
 
 
@@ -25,7 +24,9 @@ class DatasetActions:
         rows = np.searchsorted(self.index, frame_index).clip(max=len(self.index) - 1)
         if not np.array_equal(self.index[rows], frame_index):
             bad = frame_index[self.index[rows] != frame_index]
-            raise KeyError(f"Frame indices {bad[:5].tolist()} are not in the dataset the pairs were built on.")
+            raise KeyError(
+                f"Frame indices {bad[:5].tolist()} are not in the dataset the pairs were built on."
+            )
         return rows
 
 
@@ -50,3 +51,60 @@ def read_dataset_actions(root: str | Path) -> DatasetActions:
         episode_index=cols.column("episode_index").to_numpy().astype(np.int64)[order],
         index=index[order],
     )
+
+
+def normalized_actions(actions: np.ndarray, config, stats: dict) -> np.ndarray:
+    """Actions through the same LeRobot normalizer the preprocessor applies (min-max to [-1, 1])."""
+    import torch
+    from lerobot.processor import NormalizerProcessorStep, TransitionKey, create_transition
+
+    if stats is None or ACTION not in stats:
+        raise ValueError(
+            "Dataset stats with an 'action' entry are required to normalise actions for the pairs."
+        )
+    step = NormalizerProcessorStep(
+        features={ACTION: config.action_feature}, norm_map=config.normalization_mapping, stats=stats
+    )
+    out = step(create_transition(action=torch.from_numpy(actions).float()))[TransitionKey.ACTION]
+    return out.double().numpy()
+
+
+def pair_cache_path(config, root: str | Path | None = None) -> Path:
+    """`<pair_cache_dir or dataset root/class_pairs>/pairs-h<horizon>-q<quantile>.npz`."""
+    name = f"pairs-h{config.dtw_horizon}-q{config.pair_quantile:g}.npz"
+    if config.pair_cache_dir:
+        return Path(config.pair_cache_dir) / name
+    if root is None:
+        raise ValueError("Need the dataset root (or pair_cache_dir) to locate the pair cache.")
+    return Path(root) / "class_pairs" / name
+
+
+def pair_inputs(
+    config, meta, stats: dict | None = None
+) -> tuple[DatasetActions, np.ndarray, np.ndarray | None]:
+    """(frames, normalised actions, per-dim scale) of a dataset: exactly what its pair cache is built from."""
+    frames = read_dataset_actions(meta.root)
+    actions = normalized_actions(frames.action, config, stats if stats is not None else meta.stats)
+    scale = np.asarray(config.dtw_scale, dtype=np.float64) if config.dtw_scale else None
+    return frames, actions, scale
+
+
+def load_dataset_pairs(config, meta, stats: dict | None = None, progress: bool = True):
+    """(frames, positives) of a dataset: the cache if valid, else built by rank 0 while other ranks wait."""
+    from accelerate import PartialState
+
+    from .pairs.cache import load_or_build_pairs
+
+    frames, actions, scale = pair_inputs(config, meta, stats)
+    with PartialState().main_process_first():
+        pairs = load_or_build_pairs(
+            pair_cache_path(config, meta.root),
+            actions,
+            frames.episode_index,
+            horizon=config.dtw_horizon,
+            quantile=config.pair_quantile,
+            scale=scale,
+            engine=config.pair_engine,
+            progress=progress,
+        )
+    return frames, pairs

@@ -10,13 +10,12 @@ import copy
 import logging
 
 import torch
-import torchvision
 import torch.nn.functional as F  # noqa: N812
-from torch import Tensor, nn
-
+import torchvision
 from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax, _replace_submodules
 from lerobot.policies.utils import get_output_shape
 from lerobot.utils.constants import OBS_STATE
+from torch import Tensor, nn
 
 from .configuration_class_knn import ClassKnnConfig
 
@@ -52,7 +51,9 @@ def build_resnet_trunk(backbone: str, weights: str | None, use_group_norm: bool)
 class ImageAugment(nn.Module):
     """Resize to the trained size if needed, then random crop + Gaussian noise in training, center crop otherwise."""
 
-    def __init__(self, image_hw: tuple[int, int], resize_shape: tuple[int, int] | None, crop_shape, noise_std):
+    def __init__(
+        self, image_hw: tuple[int, int], resize_shape: tuple[int, int] | None, crop_shape, noise_std
+    ):
         super().__init__()
         self.target_hw = tuple(resize_shape or image_hw)
         self.do_crop = tuple(crop_shape) != self.target_hw

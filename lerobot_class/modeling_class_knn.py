@@ -11,34 +11,23 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
-from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.processor import NormalizerProcessorStep, TransitionKey, create_transition
-from lerobot.utils.constants import ACTION, OBS_STATE
-
 from .configuration_class_knn import ClassKnnConfig
-from .data import DatasetActions, read_dataset_actions
+from .data import DatasetActions, load_dataset_pairs, pair_inputs
 from .encoder import EmaCopy, ObservationEncoder
 from .loss import soft_info_nce
-from .pairs.cache import load_or_build_pairs
 from .pairs.lookup import PairLookup
 from .retrieval import knn_action_chunk
 
 logger = logging.getLogger(__name__)
 
 BANK_KEYS = ("bank_keys", "bank_chunks", "bank_built")
-
-
-def _main_process_first():
-    """Context in which rank 0 runs first and the other ranks wait (a no-op without accelerate/DDP)."""
-    from accelerate import PartialState
-
-    return PartialState().main_process_first()
 
 
 class ClassKnnPolicy(PreTrainedPolicy):
@@ -63,7 +52,9 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.ema = EmaCopy(self.encoder, config.ema_power, config.ema_max_decay) if config.use_ema else None
 
         self._dataset_meta = dataset_meta
-        self._dataset_stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+        self._dataset_stats = (
+            dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+        )
         if dataset_meta is not None:
             config.bank_size = int(dataset_meta.total_frames)
         n, t, a = config.bank_size, config.chunk_size, config.action_dim
@@ -79,47 +70,22 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.reset()
 
     # ----------------------------------------------------------------------------------------- pairs
-    def _normalized_actions(self, actions: np.ndarray) -> np.ndarray:
-        """Actions through the same LeRobot normalizer the preprocessor applies (min-max to [-1, 1])."""
-        if self._dataset_stats is None:
-            raise ValueError("Dataset stats are required to normalise actions for the pair cache.")
-        step = NormalizerProcessorStep(
-            features={ACTION: self.config.action_feature},
-            norm_map=self.config.normalization_mapping,
-            stats=self._dataset_stats,
-        )
-        out = step(create_transition(action=torch.from_numpy(actions).float()))[TransitionKey.ACTION]
-        return out.double().numpy()
-
     def _prepare_pairs(self, meta: Any) -> None:
-        """Load (or build on rank 0, then load everywhere) the DTW pair cache of the training dataset."""
-        self._frames = read_dataset_actions(meta.root)
+        """The training dataset's positives: the exact cache, or the online mode's sampled statistics."""
         if self.config.pair_mode == "online":
             from .pairs.online import OnlinePairs
 
+            self._frames, actions, scale = pair_inputs(self.config, meta, self._dataset_stats)
             self._online = OnlinePairs.from_sample(
-                self._normalized_actions(self._frames.action),
-                self._frames.episode_index,
-                horizon=self.config.dtw_horizon,
-                quantile=self.config.pair_quantile,
-                scale=self.config.dtw_scale,
-                sample_size=self.config.online_sample_size,
-            )
-            return
-        cache_dir = Path(self.config.pair_cache_dir) if self.config.pair_cache_dir else Path(meta.root) / "class_pairs"
-        path = cache_dir / f"pairs-h{self.config.dtw_horizon}-q{self.config.pair_quantile:g}.npz"
-        scale = np.asarray(self.config.dtw_scale, dtype=np.float64) if self.config.dtw_scale else None
-        actions = self._normalized_actions(self._frames.action)
-        with _main_process_first():
-            pairs = load_or_build_pairs(
-                path,
                 actions,
                 self._frames.episode_index,
                 horizon=self.config.dtw_horizon,
                 quantile=self.config.pair_quantile,
                 scale=scale,
-                engine=self.config.pair_engine,
+                sample_size=self.config.online_sample_size,
             )
+            return
+        self._frames, pairs = load_dataset_pairs(self.config, meta, self._dataset_stats)
         self._lookup = PairLookup(pairs)
 
     def batch_weights(self, batch: dict[str, Tensor]) -> Tensor:
@@ -214,8 +180,11 @@ class ClassKnnPolicy(PreTrainedPolicy):
         state = load_file(model_file, device="cpu")
         own = model.state_dict()
         if state.get("bank_keys") is not None and state["bank_keys"].shape != own["bank_keys"].shape:
-            logger.info("Checkpoint bank has %d rows, this dataset %d: it will be rebuilt.",
-                        state["bank_keys"].shape[0], own["bank_keys"].shape[0])
+            logger.info(
+                "Checkpoint bank has %d rows, this dataset %d: it will be rebuilt.",
+                state["bank_keys"].shape[0],
+                own["bank_keys"].shape[0],
+            )
             for k in BANK_KEYS:
                 state.pop(k, None)
         missing, unexpected = model.load_state_dict(state, strict=strict)
@@ -237,7 +206,9 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     def check_bank(self, source: str = "this policy") -> None:
         if self.config.bank_size == 0 or self.bank_keys.shape[0] == 0:
-            raise ValueError(f"{source} has an empty kNN bank (bank_size=0): rebuild it with `lerobot-class bank`.")
+            raise ValueError(
+                f"{source} has an empty kNN bank (bank_size=0): rebuild it with `lerobot-class bank`."
+            )
         if not bool(self.bank_built):
             raise ValueError(
                 f"{source} has no kNN bank in its weights (missing or never built). Rebuild it with "
@@ -274,4 +245,3 @@ class ClassKnnPolicy(PreTrainedPolicy):
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
         return self._action_queue.popleft()
-

@@ -69,7 +69,9 @@ class RandomWalkDriver(Driver):
         self.rng = np.random.default_rng(seed)
         space = env.action_space
         self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
-        self.pos = self.rng.uniform(self.low + 0.25 * (self.high - self.low), self.high - 0.25 * (self.high - self.low))
+        self.pos = self.rng.uniform(
+            self.low + 0.25 * (self.high - self.low), self.high - 0.25 * (self.high - self.low)
+        )
         self.vel = np.zeros_like(self.pos)
         return obs
 
@@ -97,7 +99,9 @@ class PushTExpertDriver(Driver):
 def _make_pusht(variant: str | None) -> gym.Env:
     import gym_pusht  # noqa: F401  (registers the env)
 
-    env = gym.make("gym_pusht/PushT-v0", obs_type="pixels_agent_pos", observation_width=96, observation_height=96)
+    env = gym.make(
+        "gym_pusht/PushT-v0", obs_type="pixels_agent_pos", observation_width=96, observation_height=96
+    )
     return _wrap_variant(env, "pusht", variant)
 
 
@@ -117,7 +121,11 @@ PUSHT = TaskSpec(
     robot_type="2d pointer",
     description="Push the T-shaped block onto the T-shaped target.",
     features={
-        "observation.image": {"dtype": "video", "shape": (96, 96, 3), "names": ["height", "width", "channel"]},
+        "observation.image": {
+            "dtype": "video",
+            "shape": (96, 96, 3),
+            "names": ["height", "width", "channel"],
+        },
         "observation.state": {"dtype": "float32", "shape": (2,), "names": _MOTORS_2},
         "action": {"dtype": "float32", "shape": (2,), "names": _MOTORS_2},
     },
@@ -146,7 +154,9 @@ class AlohaExpertDriver(Driver):
 def _make_aloha(variant: str | None) -> gym.Env:
     from ..envs.aloha_fast import make_aloha_env
 
-    return _wrap_variant(make_aloha_env("AlohaTransferCube-v0", cameras=("top",)), "aloha_transfer_cube", variant)
+    return _wrap_variant(
+        make_aloha_env("AlohaTransferCube-v0", cameras=("top",)), "aloha_transfer_cube", variant
+    )
 
 
 def _aloha_frame(obs: dict, action: np.ndarray) -> dict[str, np.ndarray]:
@@ -207,7 +217,9 @@ def get_task(name: str, variant: str | None = None) -> TaskSpec:
     if name not in TASKS:
         raise ValueError(f"Unknown task {name!r}; valid tasks: {sorted(TASKS)}.")
     if variant is not None and variant not in VARIANTS.get(name, ()):
-        raise ValueError(f"Unknown variant {variant!r} for {name}; valid variants: {list(VARIANTS.get(name, ()))}.")
+        raise ValueError(
+            f"Unknown variant {variant!r} for {name}; valid variants: {list(VARIANTS.get(name, ()))}."
+        )
     return TASKS[name]
 
 
@@ -291,7 +303,12 @@ def record(
     if state is None:
         state = wanted
         dataset = LeRobotDataset.create(
-            repo_id, fps=spec.fps, features=spec.features, root=root, robot_type=spec.robot_type, use_videos=True
+            repo_id,
+            fps=spec.fps,
+            features=spec.features,
+            root=root,
+            robot_type=spec.robot_type,
+            use_videos=True,
         )
         _write_json_atomic(root / SIDECAR, asdict(state))
     else:
@@ -359,10 +376,14 @@ def _save_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> No
         raise
 
 
-def write_dataset_card(root: Path, repo_id: str, spec: TaskSpec, state: RecordState, report: RecordReport) -> None:
+def write_dataset_card(
+    root: Path, repo_id: str, spec: TaskSpec, state: RecordState, report: RecordReport
+) -> None:
     """README.md in the dataset root: how the data was generated."""
-    expert = "random-walk driver (smoke-test data, not demonstrations)" if state.driver == "random" else (
-        f"lerobot_class scripted {spec.name} expert"
+    expert = (
+        "random-walk driver (smoke-test data, not demonstrations)"
+        if state.driver == "random"
+        else (f"lerobot_class scripted {spec.name} expert")
     )
     text = f"""---
 license: apache-2.0

@@ -112,10 +112,14 @@ def load_or_build_pairs(
     fingerprint = pair_fingerprint(actions, episode_index, horizon, quantile, scale)
     pairs, why = read_pairs(path, fingerprint)
     if pairs is not None:
-        logger.info("Using the DTW pair cache %s (%d positives, threshold %.4g)", path, len(pairs), pairs.threshold)
+        logger.info(
+            "Using the DTW pair cache %s (%d positives, threshold %.4g)", path, len(pairs), pairs.threshold
+        )
         return pairs
     logger.info("Building the DTW pair cache %s: %s.", path, why)
-    pairs = find_positive_pairs(actions, episode_index, horizon, quantile, scale, engine=engine, progress=progress)
+    pairs = find_positive_pairs(
+        actions, episode_index, horizon, quantile, scale, engine=engine, progress=progress
+    )
     write_pairs(path, pairs, fingerprint)
     logger.info("Wrote %d positives (threshold %.4g) to %s", len(pairs), pairs.threshold, path)
     return pairs

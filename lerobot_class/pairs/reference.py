@@ -12,7 +12,9 @@ from tqdm.auto import tqdm
 from .selection import PositivePairs, TopPairs
 
 
-def aeon_positive_pairs(windows: np.ndarray, m: int, block: int = 256, progress: bool = True) -> PositivePairs:
+def aeon_positive_pairs(
+    windows: np.ndarray, m: int, block: int = 256, progress: bool = True
+) -> PositivePairs:
     """The m smallest-DTW unordered pairs of (N, H, A) windows, in O(block * N + m) memory."""
     n = windows.shape[0]
     series = np.ascontiguousarray(windows.transpose(0, 2, 1))  # aeon: (cases, channels, timepoints)

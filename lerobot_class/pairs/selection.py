@@ -79,7 +79,9 @@ class TopPairs:
             raise RuntimeError(f"Engine produced only {len(d)} of the {self.m} required pairs.")
         order = np.lexsort((j, i, d))
         d, i, j = d[order], i[order], j[order]
-        return PositivePairs(i=i, j=j, distance=d, weight=soft_weights(d), threshold=float(d[-1]), n_frames=n_frames)
+        return PositivePairs(
+            i=i, j=j, distance=d, weight=soft_weights(d), threshold=float(d[-1]), n_frames=n_frames
+        )
 
 
 def soft_weights(distance: np.ndarray) -> np.ndarray:

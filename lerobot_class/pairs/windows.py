@@ -68,6 +68,8 @@ def action_windows(
     if scale is not None:
         scale = np.asarray(scale, dtype=np.float64)
         if scale.shape != (actions.shape[1],):
-            raise ValueError(f"scale must have shape ({actions.shape[1]},) (one per action dim), got {scale.shape}.")
+            raise ValueError(
+                f"scale must have shape ({actions.shape[1]},) (one per action dim), got {scale.shape}."
+            )
         actions = actions * scale
     return actions[window_rows(episode_index, horizon)]

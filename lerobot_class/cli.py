@@ -1,0 +1,247 @@
+"""`lerobot-class <command>`: the project's one console script.
+
+Commands: `record` (scripted demonstrations), `pairs` (build/check the DTW pair cache ahead of training),
+`bank` (rebuild a checkpoint's kNN bank on any dataset), `export` (a standalone CLASS encoder), and
+`quickstart` (record -> lerobot-train -> lerobot-eval on a small Push-T default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+logger = logging.getLogger("lerobot_class")
+
+
+def _add_dataset_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset.repo_id", dest="repo_id", required=True)
+    p.add_argument("--dataset.root", dest="root", default=None)
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from .demos.record import record
+
+    root = args.root or str(Path("data") / args.repo_id.replace("/", "__"))
+    report = record(
+        args.env,
+        root=root,
+        repo_id=args.repo_id,
+        num_episodes=args.num_episodes,
+        seed=args.seed,
+        variant=args.variant,
+        driver=args.driver,
+        max_steps=args.max_steps,
+        push_to_hub=args.push_to_hub,
+    )
+    print(json.dumps({**report.__dict__, "root": str(report.root)}))
+    return 0
+
+
+def _cmd_pairs(args: argparse.Namespace) -> int:
+    import numpy as np
+    from lerobot.configs import FeatureType
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from .configuration_class_knn import ClassKnnConfig
+    from .data import pair_cache_path, pair_inputs
+    from .pairs.cache import pair_fingerprint, read_pairs
+
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    cfg = ClassKnnConfig(
+        dtw_horizon=args.horizon, pair_quantile=args.quantile, dtw_scale=args.scale, pair_engine=args.engine
+    )
+    features = dataset_to_policy_features(meta.features)
+    cfg.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
+    frames, actions, scale = pair_inputs(cfg, meta)
+    episode_index = frames.episode_index
+    cfg.pair_cache_dir = args.cache_dir
+    path = pair_cache_path(cfg, meta.root)
+    if args.check:
+        pairs, why = read_pairs(
+            path, pair_fingerprint(actions, episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale)
+        )
+        print(
+            f"{path}: "
+            + (f"valid, {len(pairs)} positives, threshold {pairs.threshold:.6g}" if pairs else why)
+        )
+        return 0 if pairs is not None else 1
+    if args.num_shards > 1:
+        from .pairs_glue import build_shard_for_dataset
+
+        out = build_shard_for_dataset(cfg, meta, path, args.num_shards, args.shard_index)
+        print(f"shard written: {out}")
+        return 0
+    from .pairs.cache import load_or_build_pairs
+
+    pairs = load_or_build_pairs(
+        path, actions, episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale, args.engine
+    )
+    n_anchor = np.bincount(np.concatenate([pairs.i, pairs.j]), minlength=pairs.n_frames)
+    print(
+        f"{path}: {len(pairs)} positives over {pairs.n_frames} frames, threshold {pairs.threshold:.6g}, "
+        f"{n_anchor.mean():.1f} positives per frame"
+    )
+    return 0
+
+
+def _cmd_bank(args: argparse.Namespace) -> int:
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from .bank import bank_dataset
+    from .modeling_class_knn import ClassKnnPolicy
+
+    path = Path(args.policy_path)
+    policy = ClassKnnPolicy.from_pretrained(str(path), require_bank=False)
+    if args.device:
+        policy.config.device = args.device
+        policy.to(args.device)
+    preprocessor, _ = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(path),
+        preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
+    )
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    dataset = bank_dataset(args.repo_id, args.root, meta.fps, policy.config.chunk_size)
+    policy.refresh_bank(dataset=dataset, preprocessor=preprocessor)
+    save_policy_atomically(policy, path if args.output is None else Path(args.output))
+    print(f"bank of {policy.config.bank_size} frames written to {args.output or path}")
+    return 0
+
+
+def save_policy_atomically(policy, directory: Path) -> None:
+    """Write config + weights into a temp folder beside `directory`, then move each file into place."""
+    directory.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
+    try:
+        policy.save_pretrained(tmp)
+        for f in tmp.iterdir():
+            os.replace(f, directory / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import export_encoder
+
+    out = export_encoder(args.policy_path, args.output, push_to_hub=args.push_to_hub, repo_id=args.repo_id)
+    print(f"encoder exported to {out}")
+    return 0
+
+
+def _run(cmd: list[str]) -> None:
+    logger.info("$ %s", " ".join(cmd))
+    subprocess.run(cmd, check=True)
+
+
+def _cmd_quickstart(args: argparse.Namespace) -> int:
+    """The main job on a small embedded default: record Push-T, pretrain CLASS, build the bank, roll out."""
+    from .demos.record import record
+
+    out = Path(args.output_dir)
+    data = out / "pusht_demos"
+    report = record("pusht", root=data, repo_id="local/pusht_demos", num_episodes=args.episodes, seed=0)
+    logger.info("Recorded %d expert episodes (%d dropped)", report.recorded, report.dropped)
+    train_dir = out / "train"
+    if train_dir.exists():
+        shutil.rmtree(train_dir)
+    py = sys.executable
+    _run([
+        py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn",
+        "--dataset.repo_id=local/pusht_demos", f"--dataset.root={data}", "--policy.push_to_hub=false",
+        f"--policy.pretrained_backbone_weights={args.backbone_weights}", f"--policy.device={args.device}",
+        f"--batch_size={args.batch_size}", f"--steps={args.steps}", f"--save_freq={args.steps}",
+        "--num_workers=0", f"--output_dir={train_dir}", "--policy.pair_quantile=0.015",
+        "--policy.tau_nn=0.01", "--policy.scheduler_warmup_steps=10", "--log_freq=10",
+    ])  # fmt: skip
+    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    _run([
+        py, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", "--env.type=pusht",
+        "--env.observation_height=96", "--env.observation_width=96", f"--eval.n_episodes={args.eval_episodes}",
+        f"--eval.batch_size={args.eval_episodes}", f"--policy.device={args.device}", f"--output_dir={out / 'eval'}",
+    ])  # fmt: skip
+    info = json.loads((out / "eval" / "eval_info.json").read_text())
+    print(json.dumps({"checkpoint": str(checkpoint), **info["overall"]}, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lerobot-class", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("record", help="record scripted demonstrations into a LeRobotDataset")
+    p.add_argument("--env", default="pusht", help="task name (pusht, aloha_transfer_cube, fetch_push)")
+    p.add_argument("--variant", default=None, help="heterogeneous variant (rand_color, dyn_cam)")
+    p.add_argument("--num-episodes", type=int, default=None)
+    p.add_argument("--root", default=None)
+    p.add_argument("--repo-id", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--driver", default="expert", help="expert (default) or random (smoke-test data)")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--push-to-hub", action="store_true")
+    p.set_defaults(func=_cmd_record)
+
+    p = sub.add_parser("pairs", help="build (or --check) the DTW pair cache of a dataset")
+    _add_dataset_args(p)
+    p.add_argument("--horizon", type=int, default=16)
+    p.add_argument("--quantile", type=float, default=0.025)
+    p.add_argument("--scale", type=float, nargs="*", default=None)
+    p.add_argument("--engine", default="auto")
+    p.add_argument("--cache-dir", default=None)
+    p.add_argument("--num-shards", type=int, default=1)
+    p.add_argument("--shard-index", type=int, default=0)
+    p.add_argument("--check", action="store_true", help="only report whether a valid cache exists")
+    p.set_defaults(func=_cmd_pairs)
+
+    p = sub.add_parser("bank", help="rebuild a class_knn checkpoint's kNN bank on a dataset")
+    p.add_argument("--policy.path", dest="policy_path", required=True)
+    _add_dataset_args(p)
+    p.add_argument("--output", default=None, help="write the rebuilt checkpoint here (default: in place)")
+    p.add_argument("--device", default=None)
+    p.set_defaults(func=_cmd_bank)
+
+    p = sub.add_parser("export", help="export a standalone CLASS encoder (optionally push it to the Hub)")
+    p.add_argument("--policy.path", dest="policy_path", required=True)
+    p.add_argument("--output", required=True)
+    p.add_argument("--push-to-hub", action="store_true")
+    p.add_argument("--repo-id", default=None)
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser(
+        "quickstart", help="record -> pretrain -> bank -> kNN rollout on a small Push-T default"
+    )
+    p.add_argument("--output-dir", default="outputs/quickstart")
+    p.add_argument("--episodes", type=int, default=12)
+    p.add_argument("--steps", type=int, default=60)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--eval-episodes", type=int, default=2)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--backbone-weights", default="null", help="torchvision weights name, or null (offline)")
+    p.set_defaults(func=_cmd_quickstart)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    if args.command == "record":
+        from .demos.record import get_task
+
+        spec = get_task(args.env, args.variant)
+        defaults = {"pusht": 206, "aloha_transfer_cube": 100}
+        args.num_episodes = args.num_episodes or defaults.get(spec.name, 50)
+        args.repo_id = args.repo_id or f"local/{spec.name}{'_' + args.variant if args.variant else ''}"
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

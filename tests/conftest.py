@@ -1,0 +1,55 @@
+"""Shared fixtures: tiny LeRobotDatasets recorded in the real simulators by the tests themselves."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def pusht_dataset(tmp_path_factory):
+    """3 short Push-T episodes (random-walk driver): real env, real LeRobotDataset v3 with video."""
+    from lerobot_class.demos.record import record
+
+    root = tmp_path_factory.mktemp("datasets") / "pusht_tiny"
+    record("pusht", root=root, repo_id="local/pusht_tiny", num_episodes=3, seed=0, driver="random",
+           max_steps=24, progress=False)  # fmt: skip
+    return "local/pusht_tiny", root
+
+
+@pytest.fixture(scope="session")
+def pusht_meta(pusht_dataset):
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    repo_id, root = pusht_dataset
+    return LeRobotDatasetMetadata(repo_id, root=root)
+
+
+def tiny_config(meta, **overrides):
+    """A class_knn config for `meta` small enough for 2 CPU cores (random init: no weight download)."""
+    from lerobot.configs import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_class import ClassKnnConfig
+
+    features = dataset_to_policy_features(meta.features)
+    kwargs = dict(
+        pretrained_backbone_weights=None,
+        device="cpu",
+        pair_quantile=0.05,
+        k_nn=4,
+        resize_shape=(48, 48),
+        spatial_softmax_num_keypoints=8,
+        bank_batch_size=32,
+        pair_engine="aeon",
+    )
+    kwargs.update(overrides)
+    cfg = ClassKnnConfig(**kwargs)
+    cfg.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
+    cfg.input_features = {k: ft for k, ft in features.items() if k not in cfg.output_features}
+    return cfg
