@@ -1,9 +1,14 @@
 """lerobot_class: CLASS (Contrastive Learning via Action Sequence Supervision) for LeRobot.
 
-Importing the package registers the `class_knn` policy type (and the LARS optimizer) with LeRobot.
+Importing the package registers the `class_knn` and `class_diffusion` policy types (and the LARS optimizer) with LeRobot.
 """
 
 from .configuration_class_knn import ClassKnnConfig, LarsConfig
 
-__all__ = ["ClassKnnConfig", "LarsConfig"]
+try:  # CLASS-DP needs LeRobot's diffusion extra (diffusers)
+    from .configuration_class_diffusion import ClassDiffusionConfig
+except ImportError:  # pragma: no cover
+    ClassDiffusionConfig = None
+
+__all__ = ["ClassDiffusionConfig", "ClassKnnConfig", "LarsConfig"]
 __version__ = "0.1.0"

@@ -66,7 +66,8 @@ class ClassKnnConfig(PreTrainedConfig):
     Encoder:
         ResNet-18 with GroupNorm and a spatial softmax per camera (shared weights across cameras), ImageNet
         initialised unless `pretrained_backbone_weights=None`; random crop (`crop_ratio` of the image) and
-        Gaussian noise (`noise_std`, in normalised pixel units) in training, center crop otherwise.
+        Gaussian noise (`noise_std`, in normalised pixel units) in training, center crop otherwise;
+        `crop_shape` (H, W) overrides `crop_ratio`.
         Datasets without cameras get a small MLP over the state instead (`state_feature_dim` outputs).
         `encoder_path`: start from an exported CLASS encoder (a local folder or a Hub repo id).
     Pretraining: soft InfoNCE with `temperature`, LARS + cosine schedule, EMA of the encoder.
@@ -103,6 +104,7 @@ class ClassKnnConfig(PreTrainedConfig):
     spatial_softmax_num_keypoints: int = 32
     resize_shape: tuple[int, int] | None = None
     crop_ratio: float = 0.9
+    crop_shape: tuple[int, int] | None = None
     noise_std: float = 0.05
     state_hidden_dim: int = 256
     state_feature_dim: int = 64
@@ -179,7 +181,10 @@ class ClassKnnConfig(PreTrainedConfig):
         return (c, *self.resize_shape) if self.resize_shape else (c, h, w)
 
     @property
-    def crop_shape(self) -> tuple[int, int]:
+    def crop_hw(self) -> tuple[int, int]:
+        """The crop the encoder sees: `crop_shape` if given, else `crop_ratio` of the (resized) image."""
+        if self.crop_shape is not None:
+            return tuple(self.crop_shape)
         _, h, w = self.image_shape
         return max(1, round(h * self.crop_ratio)), max(1, round(w * self.crop_ratio))
 

@@ -82,7 +82,7 @@ class RgbEncoder(nn.Module):
         weights = None if config.encoder_path else config.pretrained_backbone_weights
         self.backbone = build_resnet_trunk(config.vision_backbone, weights, config.use_group_norm)
         c = config.image_shape[0]
-        feature_map_shape = get_output_shape(self.backbone, (1, c, *config.crop_shape))[1:]
+        feature_map_shape = get_output_shape(self.backbone, (1, c, *config.crop_hw))[1:]
         self.pool = SpatialSoftmax(feature_map_shape, num_kp=config.spatial_softmax_num_keypoints)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -118,7 +118,7 @@ class ObservationEncoder(nn.Module):
         self.camera_keys = list(config.image_features)
         if self.camera_keys:
             image_hw = tuple(next(iter(config.image_features.values())).shape[1:])
-            self.augment = ImageAugment(image_hw, config.resize_shape, config.crop_shape, config.noise_std)
+            self.augment = ImageAugment(image_hw, config.resize_shape, config.crop_hw, config.noise_std)
             self.rgb = RgbEncoder(config)
         else:
             self.state = StateEncoder(config.state_dim, config.state_hidden_dim, config.state_feature_dim)

@@ -245,3 +245,12 @@ class ClassKnnPolicy(PreTrainedPolicy):
             chunk = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
         return self._action_queue.popleft()
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        """The card lerobot-train pushes: pip line, citation, CLASS settings; built offline."""
+        from .hub import class_model_card, policy_card_loading
+
+        steps = getattr(cfg, "steps", None)
+        return class_model_card(
+            model_type, self.config, dataset_repo_id, steps, policy_card_loading(model_type), tags
+        )

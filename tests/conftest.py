@@ -53,3 +53,35 @@ def tiny_config(meta, **overrides):
     cfg.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
     cfg.input_features = {k: ft for k, ft in features.items() if k not in cfg.output_features}
     return cfg
+
+
+def preprocessed_batch(repo_id, root, policy, n=8):
+    """n frames of the dataset, collated and preprocessed as lerobot-train would."""
+    import torch
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+
+    ds = LeRobotDataset(repo_id, root=root)
+    # Consecutive frames of two episodes: neighbours in time are DTW positives, so the batch has some.
+    items = [ds[i] for i in [*range(n // 2), *range(30, 30 + n - n // 2)]]
+    batch = torch.utils.data.default_collate(items)
+    pre, _ = make_class_knn_pre_post_processors(policy.config, policy._dataset_stats)
+    return pre(batch)
+
+
+@pytest.fixture(scope="session")
+def trained(pusht_dataset, pusht_meta, tmp_path_factory):
+    """(policy after one pretraining step, its batch, loss, logged stats, saved checkpoint folder)."""
+    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+
+    repo_id, root = pusht_dataset
+    policy = ClassKnnPolicy(tiny_config(pusht_meta), dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta)
+    batch = preprocessed_batch(repo_id, root, policy)
+    policy.train()
+    loss, out = policy.forward(batch)
+    loss.backward()
+    policy.update()
+    out_dir = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
+    policy.save_pretrained(out_dir)  # rebuilds the stale bank first
+    return policy, batch, loss, out, out_dir

@@ -7,35 +7,11 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import tiny_config
+from conftest import preprocessed_batch, tiny_config
+from lerobot.datasets import LeRobotDataset
 from safetensors.torch import load_file, save_file
 
-from lerobot.datasets import LeRobotDataset
 from lerobot_class.modeling_class_knn import ClassKnnPolicy
-from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
-
-
-def _batch(repo_id, root, policy, n=8):
-    ds = LeRobotDataset(repo_id, root=root)
-    # Consecutive frames of two episodes: neighbours in time are DTW positives, so the batch has some.
-    items = [ds[i] for i in [*range(n // 2), *range(30, 30 + n - n // 2)]]
-    batch = torch.utils.data.default_collate(items)
-    pre, _ = make_class_knn_pre_post_processors(policy.config, policy._dataset_stats)
-    return pre(batch)
-
-
-@pytest.fixture(scope="module")
-def trained(pusht_dataset, pusht_meta, tmp_path_factory):
-    repo_id, root = pusht_dataset
-    policy = ClassKnnPolicy(tiny_config(pusht_meta), dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta)
-    batch = _batch(repo_id, root, policy)
-    policy.train()
-    loss, out = policy.forward(batch)
-    loss.backward()
-    policy.update()
-    out_dir = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
-    policy.save_pretrained(out_dir)  # rebuilds the stale bank first
-    return policy, batch, loss, out, out_dir
 
 
 def test_forward_is_a_contrastive_step(trained, pusht_meta):
@@ -93,7 +69,9 @@ def test_checkpoint_without_bank_is_an_error(trained, tmp_path):
 def test_camera_mismatch_names_both_sets(trained):
     policy, batch, *_ = trained
     renamed = {("observation.images.wrist" if k == "observation.image" else k): v for k, v in batch.items()}
-    with pytest.raises(ValueError, match=r"trained on \['observation.image'\].*provides \['observation.images.wrist'\]"):
+    with pytest.raises(
+        ValueError, match=r"trained on \['observation.image'\].*provides \['observation.images.wrist'\]"
+    ):
         policy.predict_action_chunk(renamed)
 
 
@@ -129,5 +107,5 @@ def test_state_only_dataset_trains_with_mlp_encoder(pusht_dataset, pusht_meta):
     cfg.input_features = {k: v for k, v in cfg.input_features.items() if k == "observation.state"}
     policy = ClassKnnPolicy(cfg, dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta)
     assert not hasattr(policy.encoder, "rgb") and cfg.feature_dim == cfg.state_feature_dim
-    loss, _ = policy.forward(_batch(repo_id, root, policy))
+    loss, _ = policy.forward(preprocessed_batch(repo_id, root, policy))
     assert torch.isfinite(loss)

@@ -34,7 +34,8 @@ from gym_aloha.utils import sample_box_pose
 
 logger = logging.getLogger(__name__)
 
-#: Stiffer weld than the XML's ``.25 .25 0.001``; without it the replayed grasps mostly miss.
+#: Stiffer weld than the XML's ``.25 .25 0.001``: with the XML's, the grippers lag the mocap bodies by
+#: centimetres and only ~1 in 10 scripted episodes succeeds.
 STIFF_WELD_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 
 _MAX_REWARD = 4
@@ -239,15 +240,15 @@ def _weld_ids(physics: mujoco.Physics) -> dict[str, int]:
 def plan_transfer_cube(seed: int, episode_length: int = 400) -> AlohaPlan:
     """Plans one transfer-cube episode for the cube pose ``AlohaEnv.reset(seed=seed)`` produces.
 
-    Runs the end-effector task privately (no rendering, ~1 s) and returns the joint trajectory it
-    produced, with the gripper channels set to the commanded (not measured) openings so that the
-    joint-space env squeezes the cube as hard as the planner did.
+    Runs the end-effector task privately (no rendering, well under a second) and returns the joint
+    trajectory it produced, with the gripper channels set to the commanded (not measured) openings so
+    that the joint-space env squeezes the cube as hard as the planner did.
     """
     return plan_transfer_cube_for_pose(sample_box_pose(seed), episode_length)
 
 
 def plan_transfer_cube_for_pose(box_pose: np.ndarray, episode_length: int = 400) -> AlohaPlan:
-    """Same as :func:`plan_transfer_cube` for an explicit cube pose (replay it under ``box_pose_override``)."""
+    """Like :func:`plan_transfer_cube` for an explicit cube pose; replay it under ``box_pose_override``."""
     box_pose = np.asarray(box_pose, dtype=np.float64).copy()
     env = _make_planning_env(box_pose)
     env.reset()

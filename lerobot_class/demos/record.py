@@ -138,11 +138,11 @@ PUSHT = TaskSpec(
 # ------------------------------------------------------------------------------------------- Aloha
 class AlohaExpertDriver(Driver):
     def reset(self, env: gym.Env, seed: int) -> dict:
-        from .aloha_expert import plan_transfer_cube, set_box_pose
+        from .aloha_expert import plan_transfer_cube
 
+        # The plan's cube pose is gym_aloha's own sample for this seed, so reset(seed) places it there.
         self.plan = plan_transfer_cube(seed)
         self.t = 0
-        set_box_pose(self.plan.box_pose)
         return super().reset(env, seed)
 
     def act(self, env: gym.Env, obs: dict) -> np.ndarray:

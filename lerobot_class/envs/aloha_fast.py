@@ -25,8 +25,15 @@ from gymnasium import spaces
 logger = logging.getLogger(__name__)
 
 #: Cameras defined in gym_aloha's scene and arm XMLs.
-KNOWN_CAMERAS: tuple[str, ...] = ("top", "angle", "front_close", "left_pillar", "right_pillar", "left_wrist",
-                                  "right_wrist")
+KNOWN_CAMERAS: tuple[str, ...] = (
+    "top",
+    "angle",
+    "front_close",
+    "left_pillar",
+    "right_pillar",
+    "left_wrist",
+    "right_wrist",
+)
 
 #: gymnasium task name -> (gym_aloha internal task name, joint-space XML file, task class).
 _TASKS: dict[str, tuple[str, str, type]] = {
@@ -153,7 +160,7 @@ class FastAlohaEnv(AlohaEnv):
 
 
 def register_fast_aloha_envs() -> None:
-    """Registers the fast envs as gymnasium ids (idempotent), e.g. ``lerobot_class/AlohaTransferCubeFast-v0``."""
+    """Registers the fast envs as gymnasium ids (idempotent): ``lerobot_class/Aloha*Fast-v0``."""
     for stock_name, fast_id in FAST_ENV_IDS.items():
         if fast_id in gymnasium.registry:
             continue
@@ -173,7 +180,7 @@ def make_aloha_env(
     obs_type: str = "pixels_agent_pos",
     **kwargs: Any,
 ) -> gymnasium.Env:
-    """Drop-in for ``gymnasium.make("gym_aloha/" + task, obs_type=obs_type, **kwargs)`` that renders only ``cameras``.
+    """Like ``gymnasium.make("gym_aloha/" + task, obs_type=obs_type, **kwargs)`` but renders only ``cameras``.
 
     ``kwargs`` go to ``gymnasium.make`` (e.g. ``max_episode_steps=400`` as LeRobot uses, ``render_mode``).
     """

@@ -1,0 +1,82 @@
+"""ClassDiffusionPolicy: LeRobot's DiffusionPolicy, reused as is, with its image encoder loaded from CLASS."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+from .configuration_class_diffusion import ClassDiffusionConfig
+
+logger = logging.getLogger(__name__)
+
+
+def _encoder_expectations(config: ClassDiffusionConfig) -> dict[str, Any]:
+    c, h, w = next(iter(config.image_features.values())).shape
+    image_hw = tuple(config.resize_shape) if config.resize_shape else (h, w)
+    return {
+        "camera_keys": sorted(config.image_features),
+        "image_shape": [c, h, w] if not config.resize_shape else [c, *image_hw],
+        "crop_shape": list(config.crop_shape) if config.crop_shape else list(image_hw),
+    }
+
+
+class ClassDiffusionPolicy(DiffusionPolicy):
+    config_class = ClassDiffusionConfig
+    name = "class_diffusion"
+
+    def __init__(self, config: ClassDiffusionConfig, **kwargs: Any):
+        if config.encoder_path and config.image_features:
+            from .export import encoder_state
+
+            _, meta = encoder_state(config.encoder_path)
+            spec = meta["spec"]
+            if config.crop_shape is None and spec["crop_shape"]:
+                config.crop_shape = tuple(spec["crop_shape"])
+            if config.resize_shape is None and spec["resize_shape"]:
+                config.resize_shape = tuple(spec["resize_shape"])
+            if spec["spatial_softmax_num_keypoints"] != config.spatial_softmax_num_keypoints:
+                config.spatial_softmax_num_keypoints = spec["spatial_softmax_num_keypoints"]
+        super().__init__(config, **kwargs)
+        if config.encoder_path and config.image_features:
+            self._load_class_encoder(config)
+
+    def _load_class_encoder(self, config: ClassDiffusionConfig) -> None:
+        """Copy the CLASS `rgb.backbone` / `rgb.pool` weights into every Diffusion RGB encoder."""
+        from .export import encoder_state
+
+        state, _ = encoder_state(config.encoder_path, expected=_encoder_expectations(config))
+        rgb = {k.removeprefix("rgb."): v for k, v in state.items() if k.startswith("rgb.")}
+        encoders = self.diffusion.rgb_encoder
+        for encoder in encoders if hasattr(encoders, "__iter__") else [encoders]:
+            missing, unexpected = encoder.load_state_dict(rgb, strict=False)
+            if unexpected or any(
+                not k.startswith(("out.", "resize", "center_crop", "maybe_random_crop")) for k in missing
+            ):
+                raise ValueError(
+                    f"{config.encoder_path} does not fit Diffusion Policy's RGB encoder (missing {missing}, "
+                    f"unexpected {unexpected})."
+                )
+        logger.info("Diffusion RGB encoder initialised from the CLASS encoder %s", config.encoder_path)
+
+    def get_optim_params(self) -> list[dict]:
+        """Two groups: the pretrained image encoder at `encoder_lr`, everything else at the head's lr."""
+        encoder_ids = (
+            {id(p) for p in self.diffusion.rgb_encoder.parameters()} if self.config.image_features else set()
+        )
+        head = [p for p in self.diffusion.parameters() if id(p) not in encoder_ids]
+        groups = [{"params": head}]
+        if encoder_ids:
+            groups.append(
+                {"params": list(self.diffusion.rgb_encoder.parameters()), "lr": self.config.encoder_lr}
+            )
+        return groups
+
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
+        from .hub import class_model_card, policy_card_loading
+
+        steps = getattr(cfg, "steps", None)
+        return class_model_card(
+            model_type, self.config, dataset_repo_id, steps, policy_card_loading(model_type), tags
+        )

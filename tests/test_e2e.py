@@ -1,0 +1,122 @@
+"""The real entry points: lerobot-train --policy.type=class_knn, then lerobot-eval in Push-T and Aloha."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "PYTHONWARNINGS": "ignore"}
+BIN = Path(sys.executable).parent
+
+
+def run(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
+    proc = subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+def test_plugin_is_discovered_without_flags():
+    """A fresh interpreter: LeRobot's own discovery imports the installed distribution and registers class_knn."""
+    code = (
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "from lerobot.configs import PreTrainedConfig\n"
+        "assert 'class_knn' not in PreTrainedConfig.get_known_choices()\n"
+        "register_third_party_plugins()\n"
+        "assert 'class_knn' in PreTrainedConfig.get_known_choices()\n"
+        "from lerobot.policies.factory import get_policy_class\n"
+        "print(get_policy_class('class_knn').__name__)\n"
+    )
+    out = run([sys.executable, "-c", code])
+    assert out.stdout.strip().endswith("ClassKnnPolicy")
+
+
+def train(repo_id: str, root: Path, out: Path, *extra: str) -> Path:
+    run([
+        str(BIN / "lerobot-train"), "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
+        "--policy.device=cpu", "--batch_size=8", "--steps=2", "--save_freq=2", "--num_workers=0",
+        f"--output_dir={out}", "--policy.pair_quantile=0.05", "--policy.k_nn=4",
+        "--policy.spatial_softmax_num_keypoints=8", *extra,
+    ])  # fmt: skip
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").exists()
+    return ckpt
+
+
+def evaluate(ckpt: Path, out: Path, *env_args: str) -> dict:
+    run([
+        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_args, "--eval.n_episodes=1",
+        "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
+    ])  # fmt: skip
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    return info
+
+
+@pytest.mark.slow
+def test_train_then_eval_pusht(pusht_dataset, tmp_path):
+    repo_id, root = pusht_dataset
+    ckpt = train(repo_id, root, tmp_path / "train", "--policy.resize_shape=[48,48]")
+    info = evaluate(ckpt, tmp_path / "eval", "--env.type=pusht", "--env.episode_length=10")
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+
+
+@pytest.fixture(scope="session")
+def aloha_dataset(tmp_path_factory):
+    from lerobot_class.demos.record import record
+
+    root = tmp_path_factory.mktemp("datasets") / "aloha_tiny"
+    record("aloha_transfer_cube", root=root, repo_id="local/aloha_tiny", num_episodes=2, seed=0,
+           driver="random", max_steps=12, progress=False)  # fmt: skip
+    return "local/aloha_tiny", root
+
+
+@pytest.mark.slow
+def test_train_then_eval_aloha(aloha_dataset, tmp_path):
+    repo_id, root = aloha_dataset
+    ckpt = train(repo_id, root, tmp_path / "train", "--policy.resize_shape=[48,64]")
+    evaluate(
+        ckpt,
+        tmp_path / "eval",
+        "--env.type=aloha",
+        "--env.task=AlohaTransferCube-v0",
+        "--env.episode_length=5",
+    )
+
+
+@pytest.mark.slow
+def test_class_diffusion_trains_and_evaluates(trained, pusht_dataset, tmp_path):
+    """CLASS-DP: LeRobot's Diffusion Policy started from an exported CLASS encoder, through the real CLIs."""
+    from safetensors.torch import load_file
+
+    from lerobot_class.export import export_encoder
+
+    *_, ckpt = trained
+    encoder = export_encoder(ckpt, tmp_path / "encoder")
+    repo_id, root = pusht_dataset
+    out = tmp_path / "train_dp"
+    run([
+        str(BIN / "lerobot-train"), "--policy.type=class_diffusion", f"--policy.encoder_path={encoder}",
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", "--policy.push_to_hub=false",
+        "--policy.device=cpu", "--batch_size=4", "--steps=2", "--save_freq=2", "--num_workers=0",
+        "--policy.down_dims=[16,32,64]", "--policy.diffusion_step_embed_dim=16", f"--output_dir={out}",
+    ])  # fmt: skip
+    dp_ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    cfg = json.loads((dp_ckpt / "config.json").read_text())
+    assert (
+        cfg["type"] == "class_diffusion" and cfg["num_inference_steps"] == 16 and cfg["n_action_steps"] == 12
+    )
+    assert cfg["noise_scheduler_type"] == "DDIM" and cfg["prediction_type"] == "epsilon"
+    # The encoder moved (lr 1e-5) but started from CLASS: its weights are still close to the export's.
+    dp = load_file(dp_ckpt / "model.safetensors")
+    cls = load_file(encoder / "model.safetensors")
+    dp_keys = [k for k in dp if k.startswith("diffusion.rgb_encoder") and k.endswith("backbone.0.weight")]
+    assert dp_keys
+    for k in dp_keys:
+        assert (dp[k] - cls["rgb.backbone.0.weight"]).abs().max() < 1e-3
+    evaluate(dp_ckpt, tmp_path / "eval_dp", "--env.type=pusht", "--env.episode_length=4")

@@ -1,0 +1,95 @@
+"""Exported CLASS encoders, class_knn started from one, CLASS-DP, Hub upload path, model cards."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from conftest import tiny_config
+
+from lerobot_class.export import export_encoder, load_encoder, push_encoder
+from lerobot_class.modeling_class_knn import ClassKnnPolicy
+
+
+@pytest.fixture(scope="module")
+def exported(trained, tmp_path_factory):
+    policy, batch, _, _, ckpt = trained
+    out = export_encoder(ckpt, tmp_path_factory.mktemp("enc") / "class_encoder")
+    return policy, batch, ckpt, out
+
+
+def test_export_load_gives_identical_features(exported):
+    policy, batch, _, out = exported
+    assert sorted(p.name for p in out.iterdir()) == ["README.md", "encoder_config.json", "model.safetensors"]
+    encoder, meta = load_encoder(out)
+    assert meta["spec"]["camera_keys"] == ["observation.image"]
+    torch.testing.assert_close(encoder(batch), policy.ema.module(batch, augment=False))
+    card = (out / "README.md").read_text()
+    assert "pip install lerobot_policy_class" in card and "pair_quantile" in card and "@inproceedings" in card
+
+
+def test_class_knn_from_exported_encoder_acts_like_the_original(exported, pusht_dataset, pusht_meta):
+    policy, batch, ckpt, out = exported
+    original = ClassKnnPolicy.from_pretrained(ckpt).eval()
+    fresh = ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(out)), dataset_stats=pusht_meta.stats,
+                           dataset_meta=pusht_meta)  # fmt: skip
+    fresh.refresh_bank(progress=False)
+    fresh.eval()
+    torch.testing.assert_close(fresh.bank_keys, original.bank_keys)
+    torch.testing.assert_close(fresh.predict_action_chunk(batch), original.predict_action_chunk(batch))
+
+
+def test_bad_encoder_paths(exported, pusht_meta, tmp_path):
+    *_, out = exported
+    with pytest.raises(ValueError, match="is not a CLASS encoder"):
+        ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(tmp_path)))
+    with pytest.raises(ValueError, match=r"image_shape=\[3, 48, 48\].*image_shape=\[3, 40, 40\]"):
+        ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(out), resize_shape=(40, 40)))
+    cfg = tiny_config(pusht_meta, encoder_path=str(out))
+    cfg.input_features = {
+        ("observation.images.wrist" if k == "observation.image" else k): v
+        for k, v in cfg.input_features.items()
+    }
+    with pytest.raises(
+        ValueError, match=r"camera_keys=\['observation.image'\].*\['observation.images.wrist'\]"
+    ):
+        ClassKnnPolicy(cfg)
+    with pytest.raises(RuntimeError, match="not-a/real-repo"):
+        load_encoder("not-a/real-repo")  # HF_HUB_OFFLINE: the Hub cannot be reached
+
+
+def test_upload_path_up_to_the_network(exported, monkeypatch):
+    *_, out = exported
+    sent = {}
+
+    class FakeApi:  # the network boundary: everything before it is real
+        def create_repo(self, repo_id, exist_ok):
+            sent["repo"] = repo_id
+
+        def upload_folder(self, repo_id, folder_path, commit_message):
+            from pathlib import Path
+
+            sent["files"] = sorted(p.name for p in Path(folder_path).iterdir())
+            sent["config"] = json.loads((Path(folder_path) / "encoder_config.json").read_text())
+            return "ok"
+
+    monkeypatch.setattr("huggingface_hub.HfApi", FakeApi)
+    push_encoder(out, "user/class-encoder")
+    assert sent["repo"] == "user/class-encoder"
+    assert sent["files"] == ["README.md", "encoder_config.json", "model.safetensors"]
+    assert sent["config"]["format"] == "class_encoder"
+
+
+def test_unreachable_hub_names_the_repo_and_keeps_the_folder(exported):
+    *_, out = exported
+    before = sorted(p.name for p in out.iterdir())
+    with pytest.raises(RuntimeError, match="user/class-encoder"):
+        push_encoder(out, "user/class-encoder")  # HF_HUB_OFFLINE=1
+    assert sorted(p.name for p in out.iterdir()) == before
+
+
+def test_policy_model_card_is_built_offline(trained):
+    policy, *_ = trained
+    card = str(policy.generate_model_card("local/pusht_tiny", "class_knn", None, None))
+    assert "pip install lerobot_policy_class" in card and "@inproceedings" in card and "tau_nn" in card
