@@ -4,6 +4,7 @@ Importing the package registers the `class_knn` and `class_diffusion` policy typ
 """
 
 from .configuration_class_knn import ClassKnnConfig, LarsConfig
+from .envs import configs as _env_configs  # noqa: F401  (registers the --env.type names)
 
 try:  # CLASS-DP needs LeRobot's diffusion extra (diffusers)
     from .configuration_class_diffusion import ClassDiffusionConfig

@@ -58,12 +58,10 @@ def evaluate(ckpt: Path, out: Path, *env_args: str) -> dict:
     return info
 
 
-@pytest.mark.slow
-def test_train_then_eval_pusht(pusht_dataset, tmp_path):
+@pytest.fixture(scope="module")
+def pusht_ckpt(pusht_dataset, tmp_path_factory):
     repo_id, root = pusht_dataset
-    ckpt = train(repo_id, root, tmp_path / "train", "--policy.resize_shape=[48,48]")
-    info = evaluate(ckpt, tmp_path / "eval", "--env.type=pusht", "--env.episode_length=10")
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    return train(repo_id, root, tmp_path_factory.mktemp("train_pusht") / "out", "--policy.resize_shape=[48,48]")
 
 
 @pytest.fixture(scope="session")
@@ -76,17 +74,26 @@ def aloha_dataset(tmp_path_factory):
     return "local/aloha_tiny", root
 
 
-@pytest.mark.slow
-def test_train_then_eval_aloha(aloha_dataset, tmp_path):
+@pytest.fixture(scope="module")
+def aloha_ckpt(aloha_dataset, tmp_path_factory):
     repo_id, root = aloha_dataset
-    ckpt = train(repo_id, root, tmp_path / "train", "--policy.resize_shape=[48,64]")
-    evaluate(
-        ckpt,
-        tmp_path / "eval",
-        "--env.type=aloha",
-        "--env.task=AlohaTransferCube-v0",
-        "--env.episode_length=5",
-    )
+    return train(repo_id, root, tmp_path_factory.mktemp("train_aloha") / "out", "--policy.resize_shape=[48,64]")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_type", ["pusht", "pusht_rand_color"])
+def test_train_then_eval_pusht(pusht_ckpt, env_type, tmp_path):
+    info = evaluate(pusht_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=10")
+    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    assert info["per_group"][env_type]["n_episodes"] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_type", ["aloha", "aloha_fast", "aloha_dyn_cam"])
+def test_train_then_eval_aloha(aloha_ckpt, env_type, tmp_path):
+    info = evaluate(aloha_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.task=AlohaTransferCube-v0",
+                    "--env.episode_length=5")  # fmt: skip
+    assert info["per_group"][env_type]["n_episodes"] == 1
 
 
 @pytest.mark.slow

@@ -42,7 +42,7 @@ logger = logging.getLogger(__name__)
 
 ARENA = 512.0
 MAX_TARGET_STEP = 25.0  # hard limit on the distance between consecutive targets (px)
-WALK_STEP = 20.0  # target speed while walking around the block (px / env step)
+WALK_STEP = 24.0  # target speed while walking around the block (px / env step)
 AGENT_RADIUS = 15.0
 STANDOFF = 19.0  # distance from the contact point to the agent centre before a push
 VIA = 26.0  # approach point further out along the normal
@@ -55,7 +55,8 @@ OUTER_CORNER_MARGIN = 4.0
 INNER_CORNER_MARGIN = 24.0
 FINE_ERROR = 100.0  # below this pose error the planner uses dense contacts and short pushes
 COARSE_SPACING, FINE_SPACING = 8.0, 5.0
-COARSE_PUSHES = ((3.0, 3.0), (8.0, 4.0), (16.0, 6.0), (30.0, 10.0), (50.0, 12.0))  # (depth px, px / step)
+# (depth px, px / step); long fast pushes while far from the goal, short slow ones near it
+COARSE_PUSHES = ((3.0, 3.0), (8.0, 4.0), (16.0, 8.0), (30.0, 12.0), (50.0, 16.0), (80.0, 20.0), (120.0, 20.0))
 FINE_PUSHES = ((1.0, 1.0), (2.0, 1.0), (4.0, 2.0), (7.0, 2.0), (12.0, 3.0))
 HOLD_STEPS = 2  # targets repeated at the end of a push so that the trailing agent finishes it
 COVERAGE_CHECK_ERROR = 60.0  # shapely coverage is only computed below this pose error (success needs e < ~10)
@@ -65,14 +66,24 @@ RESYNC_KEEP_PLAN = 0.5  # largest shadow/env state difference for which a runnin
 QUIET_SUBSTEPS = 4  # chipmunk drops a cached contact after 3 substeps without touching
 
 # T outline in the block's body frame (bar [-60, 60] x [0, 30], stem [-15, 15] x [30, 120]).
-_T_OUTLINE = ((-60.0, 0.0), (60.0, 0.0), (60.0, 30.0), (15.0, 30.0), (15.0, 120.0), (-15.0, 120.0),
-              (-15.0, 30.0), (-60.0, 30.0))
+_T_OUTLINE = (
+    (-60.0, 0.0),
+    (60.0, 0.0),
+    (60.0, 30.0),
+    (15.0, 30.0),
+    (15.0, 120.0),
+    (-15.0, 120.0),
+    (-15.0, 30.0),
+    (-60.0, 30.0),
+)
 # Area centroid and mean squared distance to it; with them the mean squared displacement of the T's points
 # between two poses is |d centroid|^2 + 2 (1 - cos d angle) RHO2, which is the planner's pose error.
 _BAR_AREA, _STEM_AREA = 120.0 * 30.0, 30.0 * 90.0
 CENTROID_Y = (_BAR_AREA * 15.0 + _STEM_AREA * 75.0) / (_BAR_AREA + _STEM_AREA)
-RHO2 = (_BAR_AREA * ((120.0**2 + 30.0**2) / 12.0 + (15.0 - CENTROID_Y) ** 2)
-        + _STEM_AREA * ((30.0**2 + 90.0**2) / 12.0 + (75.0 - CENTROID_Y) ** 2)) / (_BAR_AREA + _STEM_AREA)
+RHO2 = (
+    _BAR_AREA * ((120.0**2 + 30.0**2) / 12.0 + (15.0 - CENTROID_Y) ** 2)
+    + _STEM_AREA * ((30.0**2 + 90.0**2) / 12.0 + (75.0 - CENTROID_Y) ** 2)
+) / (_BAR_AREA + _STEM_AREA)
 
 State = tuple[float, ...]  # agent x, y, vx, vy, block x, y, angle, vx, vy, angular velocity
 Target = tuple[float, float]
@@ -182,8 +193,18 @@ class _Physics:
 def read_state(env: PushTEnv) -> State:
     """Full dynamic state of a PushT env (or replica), enough to clone it when no contact is cached."""
     a, b = env.agent, env.block
-    return (a.position.x, a.position.y, a.velocity.x, a.velocity.y, b.position.x, b.position.y, b.angle,
-            b.velocity.x, b.velocity.y, b.angular_velocity)
+    return (
+        a.position.x,
+        a.position.y,
+        a.velocity.x,
+        a.velocity.y,
+        b.position.x,
+        b.position.y,
+        b.angle,
+        b.velocity.x,
+        b.velocity.y,
+        b.angular_velocity,
+    )
 
 
 class _Sim:
@@ -312,10 +333,32 @@ class _Planner:
 
     # -- geometry ---------------------------------------------------------------------------------------------
     @staticmethod
-    def _to_world(pose: tuple[float, float, float], pts: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    def _to_world(
+        pose: tuple[float, float, float], pts: list[tuple[float, float]]
+    ) -> list[tuple[float, float]]:
         x, y, a = pose
         c, s = math.cos(a), math.sin(a)
         return [(x + c * px - s * py, y + s * px + c * py) for px, py in pts]
+
+    @staticmethod
+    def _retreat_point(t_poly: sg.Polygon, p: tuple[float, float]) -> tuple[float, float]:
+        """A point about ``RETREAT_TO`` from the T, reached by repeatedly stepping away from the nearest face
+        (a single step out of an inner corner would move towards the other face of that corner)."""
+        x, y = p
+        for _ in range(8):
+            pt = sg.Point(x, y)
+            d = t_poly.distance(pt)
+            if d >= RETREAT_TO - 0.5:
+                break
+            if d > 1e-6:
+                near = nearest_points(t_poly, pt)[0]
+                ux, uy = x - near.x, y - near.y
+            else:
+                ux, uy = x - t_poly.centroid.x, y - t_poly.centroid.y
+            norm = math.hypot(ux, uy) or 1.0
+            x = min(max(x + ux / norm * (RETREAT_TO - d), 0.0), ARENA)
+            y = min(max(y + uy / norm * (RETREAT_TO - d), 0.0), ARENA)
+        return x, y
 
     @staticmethod
     def _walk(points: list[tuple[float, float]], step: float) -> list[Target]:
@@ -344,24 +387,20 @@ class _Planner:
         prefix: list[Target] = []
         start = last_target
         gap = t_poly.distance(agent)
-        if gap < RETREAT_IF_BELOW:
-            if gap > 1e-6:
-                near = nearest_points(t_poly, agent)[0]
-                ux, uy = agent.x - near.x, agent.y - near.y
-            else:
-                ux, uy = agent.x - t_poly.centroid.x, agent.y - t_poly.centroid.y
-            norm = math.hypot(ux, uy) or 1.0
-            rx = agent.x + ux / norm * (RETREAT_TO - gap)
-            ry = agent.y + uy / norm * (RETREAT_TO - gap)
-            prefix = self._walk([last_target, (rx, ry)], WALK_STEP)
+        if min(gap, t_poly.distance(sg.Point(last_target))) < RETREAT_IF_BELOW:
+            prefix = self._walk([last_target, self._retreat_point(t_poly, (agent.x, agent.y))], WALK_STEP)
             start = prefix[-1] if prefix else last_target
+        # Edges leaving the start may need a smaller margin when the retreat was cut short by the arena.
+        start_slack = t_poly.distance(sg.Point(start)) - 1.0
         hit, _ = self.rollout(sim0, prefix)
         if hit is not None:
             return prefix[: hit + 1]
         fp_r = self.advance(fp, sim0, prefix)
 
         # 2. Visibility graph around the inflated T, searched from the start point.
-        nodes = [start] + [p for p in self._to_world(pose, _NODES) if 0.0 <= p[0] <= ARENA and 0.0 <= p[1] <= ARENA]
+        nodes = [start] + [
+            p for p in self._to_world(pose, _NODES) if 0.0 <= p[0] <= ARENA and 0.0 <= p[1] <= ARENA
+        ]
 
         def clear(p: tuple[float, float], q: tuple[float, float], margin: float) -> bool:
             return t_poly.distance(sg.LineString([p, q])) >= margin
@@ -378,12 +417,13 @@ class _Planner:
                 if j == i:
                     continue
                 nd = d + math.dist(nodes[i], nodes[j])
-                if nd < dist[j] and clear(nodes[i], nodes[j], EDGE_CLEARANCE):
+                margin = EDGE_CLEARANCE if i else min(EDGE_CLEARANCE, start_slack)
+                if nd < dist[j] and clear(nodes[i], nodes[j], margin):
                     dist[j], prev[j] = nd, i
                     heapq.heappush(heap, (nd, j))
 
         def path_to(goal: tuple[float, float]) -> list[tuple[float, float]] | None:
-            if clear(start, goal, DIRECT_CLEARANCE):
+            if clear(start, goal, min(DIRECT_CLEARANCE, start_slack)):
                 return [start, goal]
             best, best_k = math.inf, -1
             for k in range(1, len(nodes)):
@@ -406,15 +446,18 @@ class _Planner:
         c, s = math.cos(pose[2]), math.sin(pose[2])
         best_plan: list[Target] | None = None
         best_key: tuple[float, ...] | None = None
+        skipped_arena = skipped_route = 0
         for bx, by, bnx, bny in contacts:
             px, py = pose[0] + c * bx - s * by, pose[1] + s * bx + c * by
             nx, ny = c * bnx - s * bny, s * bnx + c * bny
             via = (px - VIA * nx, py - VIA * ny)
             stand = (px - STANDOFF * nx, py - STANDOFF * ny)
             if not all(0.0 <= v <= ARENA for v in (*via, *stand)):
+                skipped_arena += 1
                 continue
             route = path_to(via)
             if route is None:
+                skipped_route += 1
                 continue
             walk = self._walk(route + [stand], WALK_STEP)
             sim_w = self.spawn(fp_r)
@@ -444,7 +487,13 @@ class _Planner:
                 if best_key is None or key < best_key:
                     best_key, best_plan = key, plan
         if best_plan is None:
-            logger.warning("no feasible push primitive; holding the current target")
+            logger.warning(
+                "no feasible push primitive (start %s, gap %.1f, %d outside the arena, %d unroutable)",
+                start,
+                gap,
+                skipped_arena,
+                skipped_route,
+            )
             return prefix or [last_target]
         logger.debug("plan: e0=%.1f fine=%s key=%s steps=%d", e0, fine, best_key, len(best_plan))
         return best_plan
@@ -572,9 +621,18 @@ def run_pusht_expert(seed: int, max_steps: int = 300, env: gymnasium.Env | None 
                 break
             if truncated:
                 break
-        logger.info("seed %d: success=%s steps=%d max_coverage=%.3f cpu=%.2fs resyncs=%d", seed, success,
-                    len(actions), max_cov, time.process_time() - t0, expert.resyncs)
-        return ExpertEpisode(np.asarray(actions, dtype=np.float32).reshape(-1, 2), success, len(actions), max_cov)
+        logger.info(
+            "seed %d: success=%s steps=%d max_coverage=%.3f cpu=%.2fs resyncs=%d",
+            seed,
+            success,
+            len(actions),
+            max_cov,
+            time.process_time() - t0,
+            expert.resyncs,
+        )
+        return ExpertEpisode(
+            np.asarray(actions, dtype=np.float32).reshape(-1, 2), success, len(actions), max_cov
+        )
     finally:
         if own_env:
             env.close()
