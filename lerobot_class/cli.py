@@ -167,7 +167,7 @@ def _cmd_quickstart(args: argparse.Namespace) -> int:
     _run([
         py, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", "--env.type=pusht",
         "--env.observation_height=96", "--env.observation_width=96", f"--eval.n_episodes={args.eval_episodes}",
-        f"--eval.batch_size={args.eval_episodes}", f"--policy.device={args.device}", f"--output_dir={out / 'eval'}",
+        "--eval.batch_size=1", f"--policy.device={args.device}", f"--output_dir={out / 'eval'}",
     ])  # fmt: skip
     info = json.loads((out / "eval" / "eval_info.json").read_text())
     print(json.dumps({"checkpoint": str(checkpoint), **info["overall"]}, indent=2))

@@ -61,7 +61,9 @@ def evaluate(ckpt: Path, out: Path, *env_args: str) -> dict:
 @pytest.fixture(scope="module")
 def pusht_ckpt(pusht_dataset, tmp_path_factory):
     repo_id, root = pusht_dataset
-    return train(repo_id, root, tmp_path_factory.mktemp("train_pusht") / "out", "--policy.resize_shape=[48,48]")
+    return train(
+        repo_id, root, tmp_path_factory.mktemp("train_pusht") / "out", "--policy.resize_shape=[48,48]"
+    )
 
 
 @pytest.fixture(scope="session")
@@ -77,7 +79,9 @@ def aloha_dataset(tmp_path_factory):
 @pytest.fixture(scope="module")
 def aloha_ckpt(aloha_dataset, tmp_path_factory):
     repo_id, root = aloha_dataset
-    return train(repo_id, root, tmp_path_factory.mktemp("train_aloha") / "out", "--policy.resize_shape=[48,64]")
+    return train(
+        repo_id, root, tmp_path_factory.mktemp("train_aloha") / "out", "--policy.resize_shape=[48,64]"
+    )
 
 
 @pytest.mark.slow
@@ -127,3 +131,28 @@ def test_class_diffusion_trains_and_evaluates(trained, pusht_dataset, tmp_path):
     for k in dp_keys:
         assert (dp[k] - cls["rgb.backbone.0.weight"]).abs().max() < 1e-3
     evaluate(dp_ckpt, tmp_path / "eval_dp", "--env.type=pusht", "--env.episode_length=4")
+
+
+@pytest.mark.slow
+def test_online_pair_mode_trains(pusht_dataset, tmp_path):
+    """pair_mode=online: no cache file; each batch's DTW on the fly inside lerobot-train."""
+    repo_id, root = pusht_dataset
+    out = tmp_path / "train_online"
+    ckpt = train(repo_id, root, out, "--policy.pair_mode=online", "--policy.online_sample_size=64",
+                 "--policy.resize_shape=[32,32]", "--log_freq=1")  # fmt: skip
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["pair_mode"] == "online"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_type", ["fetch_push", "fetch_push_dyn_cam"])
+def test_train_then_eval_fetch(env_type, tmp_path_factory, tmp_path):
+    pytest.importorskip("gymnasium_robotics")
+    from lerobot_class.demos.record import record
+
+    root = tmp_path_factory.mktemp("datasets") / "fetch_tiny"
+    record("fetch_push", root=root, repo_id="local/fetch_tiny", num_episodes=2, seed=0, max_steps=20, progress=False,
+           driver="random")  # fmt: skip
+    ckpt = train("local/fetch_tiny", root, tmp_path / "train", "--policy.resize_shape=[48,48]")
+    info = evaluate(ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=5")
+    assert info["per_group"][env_type]["n_episodes"] == 1

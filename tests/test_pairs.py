@@ -142,3 +142,25 @@ def test_lookup_matches_pair_dictionary():
         for b, rb in enumerate(rows):
             expected = 0.0 if ra == rb else table.get((min(ra, rb), max(ra, rb)), 0.0)
             assert w[a, b] == pytest.approx(expected, abs=1e-6)
+
+
+def test_online_pairs_match_the_exact_definition_on_the_whole_sample():
+    """With the sample = the whole dataset, online weights of a batch equal the exact cache's."""
+    import torch
+
+    from lerobot_class.pairs.online import OnlinePairs, pairwise_dtw
+
+    rng = np.random.default_rng(3)
+    actions, eps = random_episodes(rng, [10, 7, 9], 2)
+    windows = np.stack([np.stack([actions[r] for r in row]) for row in window_rows(eps, 4)])
+    d = pairwise_dtw(torch.from_numpy(windows[:5]), torch.from_numpy(windows)).numpy()
+    expected = np.array(
+        [[dtw_distance(windows[i].T, windows[j].T) for j in range(len(windows))] for i in range(5)]
+    )
+    np.testing.assert_allclose(d, expected, rtol=1e-12)
+    online = OnlinePairs.from_sample(actions, eps, horizon=4, quantile=0.1, sample_size=1000)
+    exact = find_positive_pairs(actions, eps, horizon=4, quantile=0.1)
+    assert online.threshold == pytest.approx(exact.threshold)
+    rows = np.array([0, 1, 2, 11, 12, 20, 21])
+    w = online.weights(torch.from_numpy(windows[rows])).numpy()
+    np.testing.assert_allclose(w, PairLookup(exact).weights(rows), atol=1e-6)

@@ -5,13 +5,17 @@
 | `pusht_rand_color` | Push-T, per-episode random colours (paper Rand-Color), 96x96            |
 | `aloha_fast`       | Aloha (`--env.task`), stock physics and pixels, renders only `top`      |
 | `aloha_dyn_cam`    | Aloha transfer cube, top view rotating per step (paper Dyn-Cam)         |
+| `fetch_push`       | gymnasium-robotics FetchPush, 96x96 image (the `robotics` extra)        |
+| `fetch_push_dyn_cam` | FetchPush, camera moving on a sphere around the table (Dyn-Cam)       |
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import AlohaEnv, EnvConfig, PushtEnv
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
 _PACKAGE = "lerobot_class.envs.registration"  # importing it registers the gym ids
 
@@ -69,3 +73,45 @@ class AlohaDynCamEnv(AlohaEnv):
         if self.task != "AlohaTransferCube-v0":
             raise ValueError(f"aloha_dyn_cam supports only AlohaTransferCube-v0, got {self.task!r}.")
         return ALOHA_DYN_CAM_ID
+
+
+@EnvConfig.register_subclass("fetch_push")
+@dataclass
+class FetchPushEnv(EnvConfig):
+    """gymnasium-robotics FetchPush with a 96x96 image (`pip install lerobot_policy_class[robotics]`)."""
+
+    task: str | None = "FetchPush-v4"
+    fps: int = 25
+    episode_length: int = 50
+    features: dict[str, PolicyFeature] = field(
+        default_factory=lambda: {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
+            "pixels": PolicyFeature(type=FeatureType.VISUAL, shape=(96, 96, 3)),
+        }
+    )
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
+    )
+
+    @property
+    def package_name(self) -> str:
+        return _PACKAGE
+
+    @property
+    def gym_id(self) -> str:
+        return "lerobot_class/FetchPushImage-v0"
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {"max_episode_steps": self.episode_length}
+
+
+@EnvConfig.register_subclass("fetch_push_dyn_cam")
+@dataclass
+class FetchPushDynCamEnv(FetchPushEnv):
+    """FetchPush seen by a camera moving on a sphere around the table (paper Dyn-Cam, Appendix E.1)."""
+
+    @property
+    def gym_id(self) -> str:
+        return "lerobot_class/FetchPushImageDynCam-v0"
