@@ -93,28 +93,47 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
 
 
 def _cmd_bank(args: argparse.Namespace) -> int:
-    from lerobot.policies.factory import make_pre_post_processors
+    """Rebuild the bank of a class_knn checkpoint, or make a checkpoint from an exported encoder + a dataset."""
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from .bank import bank_dataset
+    from .configuration_class_knn import ClassKnnConfig
     from .modeling_class_knn import ClassKnnPolicy
 
-    path = Path(args.policy_path)
-    policy = ClassKnnPolicy.from_pretrained(str(path), require_bank=False)
-    if args.device:
-        policy.config.device = args.device
-        policy.to(args.device)
-    preprocessor, _ = make_pre_post_processors(
-        policy.config,
-        pretrained_path=str(path),
-        preprocessor_overrides={"device_processor": {"device": str(policy.config.device)}},
-    )
-    from lerobot.datasets import LeRobotDatasetMetadata
-
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    if args.policy_path:
+        path = Path(args.policy_path)
+        policy = ClassKnnPolicy.from_pretrained(str(path), require_bank=False)
+        if args.device:
+            policy.config.device = args.device
+            policy.to(args.device)
+        overrides = {"device_processor": {"device": str(policy.config.device)}}
+        pre, post = make_pre_post_processors(
+            policy.config, pretrained_path=str(path), preprocessor_overrides=overrides
+        )
+    elif args.encoder_path:
+        if args.output is None:
+            raise SystemExit("--output is required with --encoder-path (where to write the new checkpoint).")
+        from .export import encoder_config_fields
+
+        fields = encoder_config_fields(args.encoder_path)
+        cfg = ClassKnnConfig(
+            encoder_path=args.encoder_path, device=args.device or "cpu", push_to_hub=False, **fields
+        )
+        policy = make_policy(cfg, ds_meta=meta)
+        pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    else:
+        raise SystemExit(
+            "Give --policy.path (a class_knn checkpoint) or --encoder-path (an exported encoder)."
+        )
     dataset = bank_dataset(args.repo_id, args.root, meta.fps, policy.config.chunk_size)
-    policy.refresh_bank(dataset=dataset, preprocessor=preprocessor)
-    save_policy_atomically(policy, path if args.output is None else Path(args.output))
-    print(f"bank of {policy.config.bank_size} frames written to {args.output or path}")
+    policy.refresh_bank(dataset=dataset, preprocessor=pre)
+    out = Path(args.output) if args.output else Path(args.policy_path)
+    save_policy_atomically(policy, out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    print(f"bank of {policy.config.bank_size} frames written to {out}")
     return 0
 
 
@@ -203,9 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_pairs)
 
     p = sub.add_parser("bank", help="rebuild a class_knn checkpoint's kNN bank on a dataset")
-    p.add_argument("--policy.path", dest="policy_path", required=True)
+    p.add_argument("--policy.path", dest="policy_path", default=None, help="a class_knn checkpoint")
+    p.add_argument("--encoder-path", default=None, help="or: an exported CLASS encoder (folder or Hub id)")
     _add_dataset_args(p)
-    p.add_argument("--output", default=None, help="write the rebuilt checkpoint here (default: in place)")
+    p.add_argument("--output", default=None, help="write the checkpoint here (default: in place)")
     p.add_argument("--device", default=None)
     p.set_defaults(func=_cmd_bank)
 

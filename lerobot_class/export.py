@@ -210,3 +210,18 @@ def load_encoder(path_or_repo: str | Path) -> tuple[torch.nn.Module, dict[str, A
     encoder = ObservationEncoder(cfg)
     encoder.load_state_dict(state, strict=True)
     return encoder.eval(), meta
+
+
+def encoder_config_fields(path_or_repo: str | Path) -> dict[str, Any]:
+    """The class_knn config fields that rebuild an exported encoder's architecture and input size."""
+    _, meta = encoder_state(path_or_repo)
+    spec = meta["spec"]
+    return {
+        "vision_backbone": spec["vision_backbone"],
+        "use_group_norm": spec["use_group_norm"],
+        "spatial_softmax_num_keypoints": spec["spatial_softmax_num_keypoints"],
+        "resize_shape": tuple(spec["resize_shape"]) if spec["resize_shape"] else None,
+        "crop_shape": tuple(spec["crop_shape"]) if spec["crop_shape"] else None,
+        "state_hidden_dim": spec["state_hidden_dim"],
+        "state_feature_dim": spec["state_feature_dim"],
+    }

@@ -84,4 +84,8 @@ def trained(pusht_dataset, pusht_meta, tmp_path_factory):
     policy.update()
     out_dir = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
     policy.save_pretrained(out_dir)  # rebuilds the stale bank first
+    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+
+    for processor in make_class_knn_pre_post_processors(policy.config, pusht_meta.stats):
+        processor.save_pretrained(out_dir)  # as lerobot-train's checkpoints hold them
     return policy, batch, loss, out, out_dir

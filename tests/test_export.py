@@ -93,3 +93,23 @@ def test_policy_model_card_is_built_offline(trained):
     policy, *_ = trained
     card = str(policy.generate_model_card("local/pusht_tiny", "class_knn", None, None))
     assert "pip install lerobot_policy_class" in card and "@inproceedings" in card and "tau_nn" in card
+
+
+def test_bank_command_rebuilds_and_builds_from_an_encoder(exported, pusht_dataset, tmp_path):
+    """`lerobot-class bank`: in place on a checkpoint, and a new evaluable checkpoint from an exported encoder."""
+    from lerobot_class.cli import main
+
+    _, batch, ckpt, enc = exported
+    repo_id, root = pusht_dataset
+    original = ClassKnnPolicy.from_pretrained(ckpt).eval()
+    rebuilt_dir = tmp_path / "rebuilt"
+    assert main(["bank", f"--policy.path={ckpt}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+                 f"--output={rebuilt_dir}"]) == 0  # fmt: skip
+    rebuilt = ClassKnnPolicy.from_pretrained(rebuilt_dir).eval()
+    torch.testing.assert_close(rebuilt.bank_keys, original.bank_keys)
+    from_encoder = tmp_path / "from_encoder"
+    assert main(["bank", f"--encoder-path={enc}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+                 f"--output={from_encoder}"]) == 0  # fmt: skip
+    assert (from_encoder / "policy_preprocessor.json").exists()
+    new = ClassKnnPolicy.from_pretrained(from_encoder).eval()
+    assert new.config.bank_size == original.config.bank_size
