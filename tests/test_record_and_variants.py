@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
 from lerobot.datasets import LeRobotDataset
+
 from lerobot_class.demos.record import PUSHT, get_task, record
 
 
@@ -100,8 +100,8 @@ def _action(env, t):
 
 
 def test_rand_color_changes_pixels_not_physics():
-    import gymnasium as gym
     import gym_pusht  # noqa: F401
+    import gymnasium as gym
 
     from lerobot_class.envs.variants import PushTRandColor
 
