@@ -71,7 +71,8 @@ class ClassKnnConfig(PreTrainedConfig):
         Datasets without cameras get a small MLP over the state instead (`state_feature_dim` outputs).
         `encoder_path`: start from an exported CLASS encoder (a local folder or a Hub repo id).
     Pretraining: soft InfoNCE with `temperature`, LARS + cosine schedule, EMA of the encoder.
-    kNN: `k_nn` neighbours by cosine similarity, softmax(cos / `tau_nn`) weights over their chunks.
+    kNN: `k_nn` neighbours by cosine similarity, softmax(cos / `tau_nn`) weights over their chunks;
+        `retrieval_index="faiss"` searches a FAISS IVF index (`retrieval_nprobe` lists) for huge banks.
     Bank: `bank_size` rows (one per training frame); set from the dataset when a policy is built for
         training, read back from config.json when a checkpoint is loaded.
     """
@@ -125,6 +126,8 @@ class ClassKnnConfig(PreTrainedConfig):
     k_nn: int = 64
     tau_nn: float = 0.01
     use_state_in_keys: bool = True
+    retrieval_index: str = "exact"
+    retrieval_nprobe: int = 16
     bank_size: int = 0
     bank_batch_size: int = 64
     bank_num_workers: int = 0
@@ -143,6 +146,8 @@ class ClassKnnConfig(PreTrainedConfig):
             raise ValueError(f"crop_ratio must be in (0, 1], got {self.crop_ratio}.")
         if self.k_nn < 1 or self.tau_nn <= 0 or self.temperature <= 0:
             raise ValueError("k_nn must be >= 1 and tau_nn, temperature > 0.")
+        if self.retrieval_index not in ("exact", "faiss"):
+            raise ValueError(f"retrieval_index must be 'exact' or 'faiss', got {self.retrieval_index!r}.")
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"vision_backbone must be a torchvision ResNet, got {self.vision_backbone!r}.")
 

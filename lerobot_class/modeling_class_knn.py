@@ -23,7 +23,7 @@ from .data import DatasetActions, load_dataset_pairs, pair_inputs
 from .encoder import EmaCopy, ObservationEncoder
 from .loss import soft_info_nce
 from .pairs.lookup import PairLookup
-from .retrieval import knn_action_chunk
+from .retrieval import FaissBankIndex, knn_action_chunk
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +62,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.register_buffer("bank_chunks", torch.zeros(n, t, a))
         self.register_buffer("bank_built", torch.zeros((), dtype=torch.bool))
         self._bank_stale = True  # set by every optimizer step, cleared by refresh_bank()
+        self._index: FaissBankIndex | None = None  # built lazily over the bank when retrieval_index="faiss"
 
         self._frames: DatasetActions | None = None
         self._lookup: PairLookup | None = None
@@ -165,6 +166,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.bank_chunks = chunks.to(device)
         self.bank_built = torch.ones((), dtype=torch.bool, device=device)
         self._bank_stale = False
+        self._index = None
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         # Every checkpoint lerobot-train writes is directly evaluable: the bank is re-encoded first.
@@ -237,6 +239,10 @@ class ClassKnnPolicy(PreTrainedPolicy):
             self.refresh_bank(progress=False)  # acting during training (e.g. lerobot-train's env eval)
         self.check_bank()
         query = self.embed(batch)
+        if self.config.retrieval_index == "faiss":
+            if self._index is None:
+                self._index = FaissBankIndex(self.bank_keys, nprobe=self.config.retrieval_nprobe)
+            return self._index.action_chunk(query, self.bank_chunks, self.config.k_nn, self.config.tau_nn)
         return knn_action_chunk(query, self.bank_keys, self.bank_chunks, self.config.k_nn, self.config.tau_nn)
 
     @torch.no_grad()

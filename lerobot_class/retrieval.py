@@ -1,10 +1,21 @@
-"""Non-parametric acting: similarity-weighted average of the action chunks of the k nearest frames."""
+"""Non-parametric acting: similarity-weighted average of the action chunks of the k nearest frames.
+
+Exact cosine top-k in torch by default; for banks of millions of frames, an optional FAISS IVF index
+(`pip install lerobot_policy_class[index]`) keeps retrieval time nearly flat in the bank size.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
+
+
+def weighted_chunks(top_sim: Tensor, top_idx: Tensor, chunks: Tensor, temperature: float) -> Tensor:
+    """sum_i softmax(sim_i / temperature) * chunks[idx_i] over each query's retrieved neighbours."""
+    weights = torch.softmax(top_sim / temperature, dim=1)  # (B, k)
+    return torch.einsum("bk,bkta->bta", weights.to(chunks.dtype), chunks[top_idx])
 
 
 def knn_action_chunk(query: Tensor, keys: Tensor, chunks: Tensor, k: int, temperature: float) -> Tensor:
@@ -16,5 +27,36 @@ def knn_action_chunk(query: Tensor, keys: Tensor, chunks: Tensor, k: int, temper
         raise ValueError("The retrieval bank is empty: build it (`lerobot-class bank ...`) before acting.")
     sim = F.normalize(query, dim=-1) @ F.normalize(keys, dim=-1).T  # (B, N) cosine similarities
     top_sim, top_idx = sim.topk(min(k, keys.shape[0]), dim=1)
-    weights = torch.softmax(top_sim / temperature, dim=1)  # (B, k)
-    return torch.einsum("bk,bkta->bta", weights, chunks[top_idx])
+    return weighted_chunks(top_sim, top_idx, chunks, temperature)
+
+
+class FaissBankIndex:
+    """Approximate cosine top-k over a large bank: FAISS inverted lists over the normalised keys."""
+
+    def __init__(self, keys: Tensor, nlist: int | None = None, nprobe: int = 16, seed: int = 0):
+        try:
+            import faiss
+        except ImportError as err:
+            raise ImportError(
+                "The FAISS bank index needs `pip install lerobot_policy_class[index]`."
+            ) from err
+        x = F.normalize(keys.float(), dim=-1).cpu().numpy()
+        n, d = x.shape
+        nlist = nlist or max(1, int(4 * np.sqrt(n)))
+        quantizer = faiss.IndexFlatIP(d)
+        self.index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
+        rng = np.random.default_rng(seed)
+        train = x[rng.choice(n, size=min(n, 64 * nlist), replace=False)]
+        self.index.train(train)
+        self.index.add(x)
+        self.index.nprobe = min(nprobe, nlist)
+        self.n = n
+
+    def search(self, query: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        q = F.normalize(query.float(), dim=-1).cpu().numpy()
+        sim, idx = self.index.search(q, min(k, self.n))
+        return torch.from_numpy(sim).to(query.device), torch.from_numpy(idx).to(query.device)
+
+    def action_chunk(self, query: Tensor, chunks: Tensor, k: int, temperature: float) -> Tensor:
+        top_sim, top_idx = self.search(query, k)
+        return weighted_chunks(top_sim, top_idx.clamp(min=0), chunks, temperature)

@@ -71,3 +71,19 @@ def test_knn_action_chunk_matches_paper_formula():
         knn_action_chunk(query, keys[:3], chunks[:3], 64, 0.1),
         literal_knn(query, keys[:3], chunks[:3], 3, 0.1),
     )
+
+
+def test_faiss_index_probing_every_list_equals_exact_retrieval():
+    pytest.importorskip("faiss")
+    from lerobot_class.retrieval import FaissBankIndex
+
+    g = torch.Generator().manual_seed(2)
+    keys, query = torch.randn(500, 8, generator=g), torch.randn(4, 8, generator=g)
+    chunks = torch.randn(500, 3, 2, generator=g)
+    index = FaissBankIndex(keys, nlist=10, nprobe=10)  # every list probed: exhaustive
+    torch.testing.assert_close(
+        index.action_chunk(query, chunks, k=6, temperature=0.1),
+        knn_action_chunk(query, keys, chunks, k=6, temperature=0.1),
+        rtol=1e-4,
+        atol=1e-5,
+    )

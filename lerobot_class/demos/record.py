@@ -332,6 +332,11 @@ def record(
             else:
                 state.dropped += 1
                 logger.info("Expert failed on seed %d: episode dropped (%d so far)", ep_seed, state.dropped)
+                if state.dropped > max_failures(num_episodes) and state.dropped > 4 * state.recorded:
+                    raise RuntimeError(
+                        f"The {task} expert failed {state.dropped} times ({state.recorded} successes): is "
+                        f"max_steps={state.max_steps} long enough for the task? Finished episodes are kept."
+                    )
             _write_json_atomic(root / SIDECAR, asdict(state))
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -344,6 +349,11 @@ def record(
     if push_to_hub:
         LeRobotDataset(repo_id, root=root).push_to_hub()
     return report
+
+
+def max_failures(num_episodes: int) -> int:
+    """Dropped episodes tolerated before a recording gives up (an expert that cannot succeed)."""
+    return max(20, 2 * num_episodes)
 
 
 def _raise_keyboard_interrupt(signum: int, frame: Any) -> None:
