@@ -20,11 +20,12 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 _PACKAGE = "lerobot_class.envs.registration"  # importing it registers the gym ids
 
 
-@EnvConfig.register_subclass("pusht_rand_color")
-@dataclass
-class PushtRandColorEnv(PushtEnv):
-    observation_height: int = 96
-    observation_width: int = 96
+class _ProjectEnv:
+    """Env types whose gym ids the plugin registers (`registration.py`), one id per supported task."""
+
+    @staticmethod
+    def gym_ids() -> dict[str, str]:
+        raise NotImplementedError
 
     @property
     def package_name(self) -> str:
@@ -32,52 +33,54 @@ class PushtRandColorEnv(PushtEnv):
 
     @property
     def gym_id(self) -> str:
+        ids = self.gym_ids()
+        if self.task not in ids:
+            raise ValueError(f"--env.type={self.type} supports --env.task in {sorted(ids)}, got {self.task!r}.")
+        return ids[self.task]
+
+
+@EnvConfig.register_subclass("pusht_rand_color")
+@dataclass
+class PushtRandColorEnv(_ProjectEnv, PushtEnv):
+    observation_height: int = 96
+    observation_width: int = 96
+
+    @staticmethod
+    def gym_ids() -> dict[str, str]:
         from .registration import PUSHT_RAND_COLOR_ID
 
-        return PUSHT_RAND_COLOR_ID
+        return {"PushT-v0": PUSHT_RAND_COLOR_ID}
 
 
 @EnvConfig.register_subclass("aloha_fast")
 @dataclass
-class AlohaFastEnv(AlohaEnv):
+class AlohaFastEnv(_ProjectEnv, AlohaEnv):
     """Stock gym_aloha rendering only the camera the policy consumes (top): same pixels, ~3x the steps/s."""
 
     task: str | None = "AlohaTransferCube-v0"
 
-    @property
-    def package_name(self) -> str:
-        return _PACKAGE
-
-    @property
-    def gym_id(self) -> str:
+    @staticmethod
+    def gym_ids() -> dict[str, str]:
         from .aloha_fast import FAST_ENV_IDS
 
-        if self.task not in FAST_ENV_IDS:
-            raise ValueError(f"aloha_fast supports --env.task in {sorted(FAST_ENV_IDS)}, got {self.task!r}.")
-        return FAST_ENV_IDS[self.task]
+        return FAST_ENV_IDS
 
 
 @EnvConfig.register_subclass("aloha_dyn_cam")
 @dataclass
-class AlohaDynCamEnv(AlohaEnv):
+class AlohaDynCamEnv(_ProjectEnv, AlohaEnv):
     task: str | None = "AlohaTransferCube-v0"
 
-    @property
-    def package_name(self) -> str:
-        return _PACKAGE
-
-    @property
-    def gym_id(self) -> str:
+    @staticmethod
+    def gym_ids() -> dict[str, str]:
         from .registration import ALOHA_DYN_CAM_ID
 
-        if self.task != "AlohaTransferCube-v0":
-            raise ValueError(f"aloha_dyn_cam supports only AlohaTransferCube-v0, got {self.task!r}.")
-        return ALOHA_DYN_CAM_ID
+        return {"AlohaTransferCube-v0": ALOHA_DYN_CAM_ID}
 
 
 @EnvConfig.register_subclass("fetch_push")
 @dataclass
-class FetchPushEnv(EnvConfig):
+class FetchPushEnv(_ProjectEnv, EnvConfig):
     """gymnasium-robotics FetchPush with a 96x96 image (`pip install lerobot_policy_class[robotics]`)."""
 
     task: str | None = "FetchPush-v4"
@@ -94,13 +97,9 @@ class FetchPushEnv(EnvConfig):
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
     )
 
-    @property
-    def package_name(self) -> str:
-        return _PACKAGE
-
-    @property
-    def gym_id(self) -> str:
-        return "lerobot_class/FetchPushImage-v0"
+    @staticmethod
+    def gym_ids() -> dict[str, str]:
+        return {"FetchPush-v4": "lerobot_class/FetchPushImage-v0"}
 
     @property
     def gym_kwargs(self) -> dict:
@@ -112,6 +111,6 @@ class FetchPushEnv(EnvConfig):
 class FetchPushDynCamEnv(FetchPushEnv):
     """FetchPush seen by a camera moving on a sphere around the table (paper Dyn-Cam, Appendix E.1)."""
 
-    @property
-    def gym_id(self) -> str:
-        return "lerobot_class/FetchPushImageDynCam-v0"
+    @staticmethod
+    def gym_ids() -> dict[str, str]:
+        return {"FetchPush-v4": "lerobot_class/FetchPushImageDynCam-v0"}
