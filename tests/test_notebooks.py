@@ -1,0 +1,140 @@
+"""The example notebooks run top to bottom and produce their figures; the viz functions on synthetic data."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from lerobot_class import viz  # noqa: E402
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+# --------------------------------------------------------------------------------------- viz (fast)
+def test_dtw_histogram():
+    d = np.random.default_rng(0).gamma(2.0, 3.0, size=500)
+    d[:3] = 0.0  # identical windows
+    fig = viz.plot_dtw_histogram(d, threshold=float(np.quantile(d, 0.02)))
+    assert isinstance(fig, plt.Figure) and len(fig.axes) == 1
+    _, ax = plt.subplots()
+    assert viz.plot_dtw_histogram(d, 1.0, ax=ax, log_x=False) is ax.figure
+
+
+def test_positive_pairs():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(3, 96, 96, 3), dtype=np.uint8)
+    chw = rng.random((3, 3, 96, 96), dtype=np.float32)  # (C, H, W) floats are accepted too
+    wi, wj = rng.random((3, 16, 2)), rng.random((3, 16, 2))
+    fig = viz.plot_positive_pairs(frames, chw, wi, wj, rng.random(3))
+    assert len(fig.axes) == 3 * 3
+    fig = viz.plot_positive_pairs(
+        frames[:1], frames[:1], rng.random((1, 16, 14)), rng.random((1, 16, 14)), [0.1]
+    )
+    assert len(fig.axes) == 3
+    with pytest.raises(ValueError):
+        viz.plot_positive_pairs(frames, frames, wi, wj, rng.random(2))
+
+
+def test_latent_trajectories():
+    import torch
+
+    rng = np.random.default_rng(0)
+    episode = np.repeat(np.arange(5), 12)
+    emb = {"CLASS": rng.normal(size=(60, 8)), "untrained": torch.randn(60, 8)}
+    fig = viz.plot_latent_trajectories(emb, episode, max_episodes=3, seed=0)
+    assert len(fig.axes) == 2
+    assert len(viz.plot_latent_trajectories({"only": emb["CLASS"]}, episode).axes) == 1
+    with pytest.raises(ValueError):
+        viz.plot_latent_trajectories({"bad": emb["CLASS"][:10]}, episode)
+
+
+def test_nearest_neighbors():
+    rng = np.random.default_rng(0)
+    queries = rng.random((2, 3, 32, 32), dtype=np.float32)
+    neighbors = rng.integers(0, 256, size=(2, 4, 32, 32, 3), dtype=np.uint8)
+    fig = viz.plot_nearest_neighbors(queries, neighbors, rng.random((2, 4)), title="t")
+    assert len(fig.axes) == 2 * (4 + 1)
+
+
+def test_save_rollout_video_and_figure(tmp_path):
+    frames = [np.full((64, 64, 3), i * 20, dtype=np.uint8) for i in range(8)]
+    for name in ("roll.mp4", "roll.gif"):
+        path = viz.save_rollout_video(frames, tmp_path / name, fps=10)
+        assert path.exists() and path.stat().st_size > 0
+    fig, _ = plt.subplots()
+    png = viz.save_figure(fig, tmp_path / "figs", "x")
+    assert png.name == "x.png" and png.stat().st_size > 0
+
+
+# ---------------------------------------------------------------------------------- notebooks (slow)
+def _execute(name: str, out_dir: Path) -> object:
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(EXAMPLES / name, as_version=4)
+    params = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+    assert params and "FULL_SCALE = False" in params[0].source, "first code cell holds the parameters"
+    env = {"CLASS_NOTEBOOK_OUT": str(out_dir), "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)  # the kernel inherits the environment
+    try:
+        NotebookClient(
+            nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(EXAMPLES.parent)}}
+        ).execute()
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return nb
+
+
+def _assert_pngs(out_dir: Path, names: list[str]) -> None:
+    for n in names:
+        png = out_dir / f"{n}.png"
+        assert png.exists() and png.stat().st_size > 0, f"{png} was not produced"
+
+
+@pytest.mark.slow
+def test_quickstart_notebook(tmp_path):
+    nb = _execute("quickstart.ipynb", tmp_path)
+    _assert_pngs(tmp_path, ["loss"])
+    assert (tmp_path / "rollout.mp4").stat().st_size > 0
+    videos = [
+        o
+        for c in nb.cells
+        if c.cell_type == "code"
+        for o in c.get("outputs", [])
+        if o.get("output_type") == "display_data" and "<video" in str(o.get("data", {}).get("text/html", ""))
+    ]
+    assert videos, "the rollout video is displayed inline"
+
+
+@pytest.mark.slow
+def test_what_class_learns_notebook(tmp_path):
+    _execute("what_class_learns.ipynb", tmp_path)
+    _assert_pngs(
+        tmp_path,
+        [
+            "dtw_histogram",
+            "positive_pairs",
+            "latent_trajectories",
+            "nearest_neighbors_class",
+            "nearest_neighbors_untrained",
+        ],
+    )
