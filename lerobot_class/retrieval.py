@@ -31,9 +31,15 @@ def knn_action_chunk(query: Tensor, keys: Tensor, chunks: Tensor, k: int, temper
 
 
 class FaissBankIndex:
-    """Approximate cosine top-k over a large bank: FAISS inverted lists over the normalised keys."""
+    """Approximate cosine top-k over a large bank: FAISS inverted lists over the normalised keys.
 
-    def __init__(self, keys: Tensor, nlist: int | None = None, nprobe: int = 16, seed: int = 0):
+    Lists hold ~`list_size` keys whatever the bank size, so a query scans `nprobe * list_size` keys plus the
+    list centroids: retrieval time stays nearly flat from thousands to millions of frames.
+    """
+
+    def __init__(
+        self, keys: Tensor, nlist: int | None = None, nprobe: int = 16, list_size: int = 256, seed: int = 0
+    ):
         try:
             import faiss
         except ImportError as err:
@@ -42,11 +48,11 @@ class FaissBankIndex:
             ) from err
         x = F.normalize(keys.float(), dim=-1).cpu().numpy()
         n, d = x.shape
-        nlist = nlist or max(1, int(4 * np.sqrt(n)))
+        nlist = nlist or max(1, n // list_size)
         quantizer = faiss.IndexFlatIP(d)
         self.index = faiss.IndexIVFFlat(quantizer, d, nlist, faiss.METRIC_INNER_PRODUCT)
         rng = np.random.default_rng(seed)
-        train = x[rng.choice(n, size=min(n, 64 * nlist), replace=False)]
+        train = x[rng.choice(n, size=min(n, max(64 * nlist, 10_000), 200_000), replace=False)]
         self.index.train(train)
         self.index.add(x)
         self.index.nprobe = min(nprobe, nlist)
