@@ -45,6 +45,7 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
 
 def _cmd_pairs(args: argparse.Namespace) -> int:
+    """Build (or check) a dataset's pair cache: in one process, one shard of many, a merge, or via datatrove."""
     import numpy as np
     from lerobot.configs import FeatureType
     from lerobot.datasets import LeRobotDatasetMetadata
@@ -52,42 +53,62 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
 
     from .configuration_class_knn import ClassKnnConfig
     from .data import pair_cache_path, pair_inputs
-    from .pairs.cache import pair_fingerprint, read_pairs
+    from .pairs import action_windows, num_positives
+    from .pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, write_pairs
 
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     cfg = ClassKnnConfig(
-        dtw_horizon=args.horizon, pair_quantile=args.quantile, dtw_scale=args.scale, pair_engine=args.engine
-    )
+        dtw_horizon=args.horizon, pair_quantile=args.quantile, dtw_scale=args.scale, pair_engine=args.engine,
+        pair_cache_dir=args.cache_dir,
+    )  # fmt: skip
     features = dataset_to_policy_features(meta.features)
     cfg.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
     frames, actions, scale = pair_inputs(cfg, meta)
-    episode_index = frames.episode_index
-    cfg.pair_cache_dir = args.cache_dir
     path = pair_cache_path(cfg, meta.root)
+    fingerprint = pair_fingerprint(actions, frames.episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale)
     if args.check:
-        pairs, why = read_pairs(
-            path, pair_fingerprint(actions, episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale)
-        )
+        pairs, why = read_pairs(path, fingerprint)
         print(
             f"{path}: "
             + (f"valid, {len(pairs)} positives, threshold {pairs.threshold:.6g}" if pairs else why)
         )
         return 0 if pairs is not None else 1
-    if args.num_shards > 1:
-        from .pairs_glue import build_shard_for_dataset
 
-        out = build_shard_for_dataset(cfg, meta, path, args.num_shards, args.shard_index)
-        print(f"shard written: {out}")
-        return 0
-    from .pairs.cache import load_or_build_pairs
+    shard_dir = path.with_suffix(".shards")
+    if args.num_shards > 1 or args.merge or args.launcher:
+        from .pairs import shards
 
-    pairs = load_or_build_pairs(
-        path, actions, episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale, args.engine
-    )
-    n_anchor = np.bincount(np.concatenate([pairs.i, pairs.j]), minlength=pairs.n_frames)
+        windows = action_windows(actions, frames.episode_index, cfg.dtw_horizon, scale)
+        m = num_positives(len(windows), cfg.pair_quantile)
+        if args.launcher:
+            from .pairs.distributed import run_local, run_slurm
+
+            shard_dir.mkdir(parents=True, exist_ok=True)
+            windows_path = shard_dir / "windows.npy"
+            np.save(windows_path, windows)
+            if args.launcher == "slurm":
+                run_slurm(windows_path, shard_dir, args.num_shards, partition=args.partition, m=m,
+                          settings_fingerprint=fingerprint)  # fmt: skip
+                print(f"submitted {args.num_shards} shard jobs; merge with `lerobot-class pairs --merge ...`")
+                return 0
+            pairs = run_local(windows_path, shard_dir, args.num_shards, args.workers, m=m,
+                              settings_fingerprint=fingerprint)  # fmt: skip
+        elif args.merge:
+            pairs = shards.merge_shards(shard_dir, fingerprint)
+        else:
+            t_hi = shards.plan_threshold(windows, m)  # deterministic: every shard agrees on it
+            out = shards.build_shard(windows, m, t_hi, args.shard_index, args.num_shards, shard_dir,
+                                     settings_fingerprint=fingerprint, progress=True)  # fmt: skip
+            print(f"shard written: {out}")
+            return 0
+        write_pairs(path, pairs, fingerprint)
+    else:
+        pairs = load_or_build_pairs(path, actions, frames.episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale,
+                                    args.engine)  # fmt: skip
+    per_frame = 2 * len(pairs) / pairs.n_frames
     print(
         f"{path}: {len(pairs)} positives over {pairs.n_frames} frames, threshold {pairs.threshold:.6g}, "
-        f"{n_anchor.mean():.1f} positives per frame"
+        f"{per_frame:.1f} positives per frame"
     )
     return 0
 
@@ -216,8 +237,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, nargs="*", default=None)
     p.add_argument("--engine", default="auto")
     p.add_argument("--cache-dir", default=None)
-    p.add_argument("--num-shards", type=int, default=1)
-    p.add_argument("--shard-index", type=int, default=0)
+    p.add_argument("--num-shards", type=int, default=1, help="split the anchor rows into this many shards")
+    p.add_argument(
+        "--shard-index", type=int, default=0, help="build only this shard (one process / GPU each)"
+    )
+    p.add_argument("--merge", action="store_true", help="merge the finished shards into the cache")
+    p.add_argument(
+        "--launcher", choices=["local", "slurm"], default=None, help="run all shards via datatrove"
+    )
+    p.add_argument("--workers", type=int, default=2, help="local datatrove workers")
+    p.add_argument("--partition", default=None, help="slurm partition")
     p.add_argument("--check", action="store_true", help="only report whether a valid cache exists")
     p.set_defaults(func=_cmd_pairs)
 

@@ -35,7 +35,9 @@ class _ProjectEnv:
     def gym_id(self) -> str:
         ids = self.gym_ids()
         if self.task not in ids:
-            raise ValueError(f"--env.type={self.type} supports --env.task in {sorted(ids)}, got {self.task!r}.")
+            raise ValueError(
+                f"--env.type={self.type} supports --env.task in {sorted(ids)}, got {self.task!r}."
+            )
         return ids[self.task]
 
 

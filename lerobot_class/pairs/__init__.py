@@ -20,7 +20,7 @@ __all__ = [
     "window_rows",
 ]
 
-ENGINES = ("aeon",)
+ENGINES = ("aeon", "numba", "torch")  # all exact; "auto": torch on CUDA when available, else numba
 
 
 def find_positive_pairs(
@@ -42,6 +42,18 @@ def find_positive_pairs(
     m = num_positives(len(windows), quantile)
     if engine not in ("auto", *ENGINES):
         raise ValueError(f"Unknown pair engine {engine!r}; valid: {['auto', *ENGINES]}.")
+    if engine == "auto":
+        import torch
+
+        engine = "torch" if torch.cuda.is_available() else "numba"
+    if engine == "numba":
+        from .fast import numba_positive_pairs
+
+        return numba_positive_pairs(windows, m, progress=progress)
+    if engine == "torch":
+        from .torch_dtw import torch_positive_pairs
+
+        return torch_positive_pairs(windows, m, progress=progress)
     from .reference import aeon_positive_pairs
 
     return aeon_positive_pairs(windows, m, progress=progress)

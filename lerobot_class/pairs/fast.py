@@ -7,11 +7,14 @@ Why it is fast, and why it stays exact:
   computed once, in float64 by direct differences (the same operation order as the sampled distances, so a
   pair's distance does not depend on where it is computed), then shared by all pairs of the tile.
 * A global upper bound ``t_hi`` of the m-th smallest distance comes from a deterministic random sample of
-  pairs. Pairs are then rejected by lower bounds that hold in floating point (first + last cell, plus the
-  cheapest second and second-to-last cell, all on every warping path) or abandoned once a DP row exceeds
-  ``t_hi``. Every pair with ``d <= t_hi`` is kept; if fewer than m are, ``t_hi`` is raised and the pass
-  redone, never approximated. The m smallest survivors, ties broken by (distance, i, j), are the answer.
-* Memory is O(tile + survivors): one tile per thread, never N x N.
+  pairs. Pairs are then rejected by lower bounds: first + last cell (on every warping path; exact in
+  floating point), the envelope bound (each row of a path costs at least the distance of x_p to y's
+  bounding box, LB_Keogh without a band), and a DP abandoned once its row minimum plus the envelope of the
+  remaining rows exceeds ``t_hi``. Bounds derived in real arithmetic only prune with a 1e-12 relative
+  margin, far above float64 rounding of 16-step sums. Every pair with ``d <= t_hi`` is kept; if fewer than m
+  are, ``t_hi`` is raised and the pass redone, never approximated. The m smallest survivors, ties broken by
+  (distance, i, j), are the answer.
+* Memory is O(tiles in flight + survivors), never N x N.
 """
 
 from __future__ import annotations
@@ -26,14 +29,15 @@ import numpy as np
 from numba import njit, prange
 from tqdm.auto import tqdm
 
-from .selection import PositivePairs, soft_weights
+from .selection import PositivePairs
 
 logger = logging.getLogger(__name__)
 
 ANCHOR_BLOCK = 64  # anchors per tile
 CANDIDATE_BLOCK = 2048  # candidates per tile
-SAMPLE_PAIRS = 200_000  # pairs sampled to plan the threshold
+SAMPLE_PAIRS = 200_000  # pairs sampled to plan the threshold (fewer for small N, see `default_sample_size`)
 SAMPLE_Z = 5.0  # safety margin of the planned rank, in binomial standard deviations
+SAFETY = 1.0 - 1e-12  # real-arithmetic bounds prune only when beyond float rounding (~1e-14 relative)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -85,74 +89,118 @@ def _frame_index(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, inline="always")
-def _pair_dp(dm: np.ndarray, ri: np.ndarray, rj: np.ndarray, t: float, c_last: float, prev, cur) -> float:
-    """DTW of one pair from its cell costs dm[ri[p], rj[q]], abandoned (inf) once it must exceed t.
+def _pair_dp(
+    dm: np.ndarray, ncol: np.uint64, ri: np.ndarray, rj: np.ndarray, t: float, rest: np.ndarray, prev, cur
+):
+    """DTW of one pair from its cell costs dm[ri[p] * ncol + rj[q]], abandoned (inf) once it must exceed t.
 
-    Same recurrence as aeon (cost + min of the three predecessors). A row whose minimum plus the last cell
-    (on every path, after that row) exceeds t proves d > t, since path prefix sums never decrease.
+    Same recurrence as aeon (cost + min of the three predecessors). After row p every path still pays at
+    least rest[p + 1] (a lower bound of the rows below, see `_envelope_tile`), and path prefix sums never
+    decrease, so (row minimum + rest[p + 1]) * SAFETY > t proves d > t. Flat storage and unsigned indices
+    keep the inner loop free of wraparound checks.
     """
     h = ri.shape[0]
-    r0 = ri[0]
+    r0 = ri[0] * ncol
     acc = 0.0
     for q in range(h):
-        acc = dm[r0, rj[q]] + acc
+        acc = dm[r0 + rj[q]] + acc
         prev[q] = acc
     for p in range(1, h):
-        rp = ri[p]
-        v = dm[rp, rj[0]] + prev[0]
+        rp = ri[p] * ncol
+        v = dm[rp + rj[0]] + prev[0]
         cur[0] = v
         row_min = v
         for q in range(1, h):
-            m = prev[q - 1]
-            if prev[q] < m:
-                m = prev[q]
-            if v < m:
-                m = v
-            v = dm[rp, rj[q]] + m
+            a = prev[q - 1]
+            b = prev[q]
+            m = a if a < b else b
+            m = m if m < v else v
+            v = dm[rp + rj[q]] + m
             cur[q] = v
-            if v < row_min:
-                row_min = v
-        if p < h - 1 and c_last + row_min > t:
+            row_min = row_min if row_min < v else v
+        if p < h - 1 and (row_min + rest[p + 1]) * SAFETY > t:
             return np.inf
-        for q in range(h):
-            prev[q] = cur[q]
+        prev, cur = cur, prev
     return prev[h - 1]
 
 
 @njit(cache=True, inline="always")
-def _lower_bound(dm, ri, rj) -> tuple[float, float]:
-    """(first + last cell, cheap 4-cell bound): both <= the DTW distance exactly in floating point."""
-    h = ri.shape[0]
-    c00 = dm[ri[0], rj[0]]
-    c_last = dm[ri[h - 1], rj[h - 1]]
-    return c00, c_last
+def _cost_tile(ft: np.ndarray, fa: int, fb: int, fc: int, fd: int) -> np.ndarray:
+    """Flat dm[x * (fd - fc) + y] = squared distance of frames fa + x and fc + y, channels summed in order."""
+    n_ch = ft.shape[0]
+    ncol = fd - fc
+    dm = np.empty((fb - fa) * ncol)
+    for x in range(fb - fa):
+        row = dm[x * ncol : (x + 1) * ncol]
+        v = ft[0, fa + x]
+        col = ft[0, fc:fd]
+        for y in range(fd - fc):
+            diff = v - col[y]
+            row[y] = diff * diff
+        for c in range(1, n_ch):
+            v = ft[c, fa + x]
+            col = ft[c, fc:fd]
+            for y in range(fd - fc):
+                diff = v - col[y]
+                row[y] += diff * diff
+    return dm
 
 
 @njit(cache=True, inline="always")
-def _four_cell_bound(dm, ri, rj, c00: float, c_last: float) -> float:
-    """c_last + (min second-to-last + (min second + c00)): every path of H >= 4 holds one of each triple."""
-    h = ri.shape[0]
-    a = dm[ri[0], rj[1]]
-    b = dm[ri[1], rj[0]]
-    c = dm[ri[1], rj[1]]
-    m2 = a if a < b else b
-    m2 = m2 if m2 < c else c
-    a = dm[ri[h - 2], rj[h - 1]]
-    b = dm[ri[h - 1], rj[h - 2]]
-    c = dm[ri[h - 2], rj[h - 2]]
-    m3 = a if a < b else b
-    m3 = m3 if m3 < c else c
-    return c_last + (m3 + (m2 + c00))
+def _cost_tile_cols(ft: np.ndarray, fa: int, fb: int, cols: np.ndarray) -> np.ndarray:
+    """`_cost_tile` against an explicit list of column frames (same operation order, so same bits)."""
+    n_ch = ft.shape[0]
+    ncol = cols.shape[0]
+    dm = np.empty((fb - fa) * ncol)
+    for x in range(fb - fa):
+        row = dm[x * ncol : (x + 1) * ncol]
+        v = ft[0, fa + x]
+        for y in range(ncol):
+            diff = v - ft[0, cols[y]]
+            row[y] = diff * diff
+        for c in range(1, n_ch):
+            v = ft[c, fa + x]
+            for y in range(ncol):
+                diff = v - ft[c, cols[y]]
+                row[y] += diff * diff
+    return dm
+
+
+@njit(cache=True, inline="always")
+def _envelope_tile(ft: np.ndarray, fa: int, fb: int, lo: np.ndarray, hi: np.ndarray, jlo: int, c1: int):
+    """env[j - jlo, x] = squared distance of frame fa + x to the bounding box of window j (LB_Keogh term).
+
+    Any cell (p, q) costs at least the distance of x_p to y's box, and every path visits each row, so
+    sum_p env[j, frame of x_p] <= DTW (in real arithmetic; it is compared with the SAFETY margin).
+    """
+    n_ch = ft.shape[0]
+    env = np.zeros((c1 - jlo, fb - fa))
+    for jl in range(c1 - jlo):
+        row = env[jl]
+        for c in range(n_ch):
+            low = lo[jlo + jl, c]
+            high = hi[jlo + jl, c]
+            col = ft[c, fa:fb]
+            for x in range(fb - fa):
+                v = col[x]
+                g = low - v
+                g2 = v - high
+                if g2 > g:
+                    g = g2
+                if g < 0.0:
+                    g = 0.0
+                row[x] += g * g
+    return env
 
 
 @njit(cache=True, parallel=True)
-def _tile_pass(ft, r, items, t, cap, out_i, out_j, out_d, counts):
+def _tile_pass(lo, hi, ft, r, items, t, cap, out_i, out_j, out_d, counts):
     """All pairs with d <= t of each item (anchor rows [a0, a1) x candidates [c0, c1), j > i).
 
     Item k writes at most `cap` pairs at out[k * cap:]; counts[k] is always the true count, so an item that
-    overflowed is rerun with a larger cap.
+    overflowed is rerun with a larger cap. Cascade per pair: first + last cell (exact in floats), envelope
+    bound, then the DP abandoned by row minimum + envelope of the remaining rows.
     """
-    n_ch = ft.shape[0]
     h = r.shape[1]
     for k in prange(items.shape[0]):
         a0, a1, c0, c1 = items[k, 0], items[k, 1], items[k, 2], items[k, 3]
@@ -164,42 +212,42 @@ def _tile_pass(ft, r, items, t, cap, out_i, out_j, out_d, counts):
         fb = r[a1 - 1, h - 1] + 1
         fc = r[jlo, 0]
         fd = r[c1 - 1, h - 1] + 1
-        dm = np.empty((fb - fa, fd - fc))
-        for x in range(fb - fa):
-            row = dm[x]
-            f = fa + x
-            v = ft[0, f]
-            col = ft[0, fc:fd]
-            for y in range(fd - fc):
-                diff = v - col[y]
-                row[y] = diff * diff
-            for c in range(1, n_ch):
-                v = ft[c, f]
-                col = ft[c, fc:fd]
-                for y in range(fd - fc):
-                    diff = v - col[y]
-                    row[y] += diff * diff
+        dm = _cost_tile(ft, fa, fb, fc, fd)
+        ncol = np.uint64(fd - fc)
+        env = _envelope_tile(ft, fa, fb, lo, hi, jlo, c1)
         prev = np.empty(h)
         cur = np.empty(h)
-        ri = np.empty(h, np.int64)
-        rj = np.empty(h, np.int64)
+        rest = np.empty(h + 1)
+        rest[h] = 0.0
+        ri = np.empty(h, np.uint64)
+        rj = np.empty(h, np.uint64)
         base = k * cap
         cnt = 0
         for i in range(a0, a1):
             for s in range(h):
                 ri[s] = r[i, s] - fa
+            ri0 = ri[0] * ncol
+            ril = ri[h - 1] * ncol
             for j in range(max(jlo, i + 1), c1):
-                for s in range(h):
-                    rj[s] = r[j, s] - fc
-                c00, c_last = _lower_bound(dm, ri, rj)
+                c00 = dm[ri0 + np.uint64(r[j, 0] - fc)]
                 if h == 1:
                     d = c00
                 else:
-                    if c00 + c_last > t:
+                    if c00 + dm[ril + np.uint64(r[j, h - 1] - fc)] > t:
                         continue
-                    if h >= 4 and _four_cell_bound(dm, ri, rj, c00, c_last) > t:
+                    erow = env[j - jlo]
+                    total = 0.0
+                    for p in range(h):
+                        total += erow[ri[p]]
+                    if total * SAFETY > t:
                         continue
-                    d = _pair_dp(dm, ri, rj, t, c_last, prev, cur)
+                    total = 0.0
+                    for p in range(h - 1, -1, -1):
+                        total += erow[ri[p]]
+                        rest[p] = total
+                    for s in range(h):
+                        rj[s] = r[j, s] - fc
+                    d = _pair_dp(dm, ncol, ri, rj, t, rest, prev, cur)
                 if d <= t:
                     if cnt < cap:
                         out_i[base + cnt] = i
@@ -210,16 +258,48 @@ def _tile_pass(ft, r, items, t, cap, out_i, out_j, out_d, counts):
 
 
 @njit(cache=True, parallel=True)
-def _paired_dtw(w: np.ndarray, pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
-    """Full DTW of the listed pairs straight from the windows (same cell-cost operation order as tiles)."""
+def _paired_dtw(w: np.ndarray, lo: np.ndarray, hi: np.ndarray, pi: np.ndarray, pj: np.ndarray, t: float):
+    """DTW of the listed pairs straight from the windows, inf for pairs proven > t (t = inf: all exact).
+
+    Same cell-cost operation order and cascade as the tile pass, so the same pair gets the same bits.
+    """
     n_pairs = pi.shape[0]
     h = w.shape[1]
     n_ch = w.shape[2]
     out = np.empty(n_pairs)
+    idx = np.arange(h).astype(np.uint64)
     for k in prange(n_pairs):
-        x = w[pi[k]]
-        y = w[pj[k]]
-        dm = np.empty((h, h))
+        i, j = pi[k], pj[k]
+        out[k] = np.inf
+        x = w[i]
+        y = w[j]
+        if h > 1:
+            c00 = 0.0
+            c_last = 0.0
+            for c in range(n_ch):
+                diff = x[0, c] - y[0, c]
+                c00 = diff * diff if c == 0 else c00 + diff * diff
+                diff = x[h - 1, c] - y[h - 1, c]
+                c_last = diff * diff if c == 0 else c_last + diff * diff
+            if c00 + c_last > t:
+                continue
+        rest = np.empty(h + 1)
+        rest[h] = 0.0
+        total = 0.0
+        for p in range(h - 1, -1, -1):
+            e = 0.0
+            for c in range(n_ch):
+                v = x[p, c]
+                gap = lo[j, c] - v
+                gap2 = v - hi[j, c]
+                gap = gap2 if gap2 > gap else gap
+                if gap > 0.0:
+                    e += gap * gap
+            total += e
+            rest[p] = total
+        if total * SAFETY > t:
+            continue
+        dm = np.empty(h * h)
         for p in range(h):
             for q in range(h):
                 diff = x[p, 0] - y[q, 0]
@@ -227,12 +307,37 @@ def _paired_dtw(w: np.ndarray, pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
                 for c in range(1, n_ch):
                     diff = x[p, c] - y[q, c]
                     v += diff * diff
-                dm[p, q] = v
-        idx = np.arange(h)
+                dm[p * h + q] = v
         prev = np.empty(h)
         cur = np.empty(h)
-        out[k] = _pair_dp(dm, idx, idx, np.inf, 0.0, prev, cur)
+        d = _pair_dp(dm, np.uint64(h), idx, idx, t, rest, prev, cur)
+        if d <= t:
+            out[k] = d
     return out
+
+
+@njit(cache=True, parallel=True)
+def _paired_l2(w: np.ndarray, pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
+    """Squared L2 of flattened window pairs = cost of the diagonal warping path, an upper bound of DTW."""
+    out = np.empty(pi.shape[0])
+    for k in prange(pi.shape[0]):
+        x = w[pi[k]]
+        y = w[pj[k]]
+        total = 0.0
+        for p in range(w.shape[1]):
+            for c in range(w.shape[2]):
+                diff = x[p, c] - y[p, c]
+                total += diff * diff
+        out[k] = total
+    return out
+
+
+def dtw_of_pairs(windows: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Exact DTW of the pairs (windows[i[k]], windows[j[k]]), as every engine here computes it."""
+    w = check_windows(windows)
+    i = np.asarray(i, dtype=np.int64)
+    j = np.asarray(j, dtype=np.int64)
+    return _paired_dtw(w, w.min(axis=1), w.max(axis=1), i, j, np.inf)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -241,6 +346,7 @@ def _paired_dtw(w: np.ndarray, pi: np.ndarray, pj: np.ndarray) -> np.ndarray:
 
 
 def total_pairs(n: int) -> int:
+    """P = N (N - 1) / 2 unordered pairs of distinct frames."""
     return n * (n - 1) // 2
 
 
@@ -256,6 +362,7 @@ def check_windows(windows: np.ndarray) -> np.ndarray:
 
 
 def check_m(m: int, n: int) -> int:
+    """m as an int in [1, P]; ValueError otherwise."""
     total = total_pairs(n)
     if not 1 <= int(m) <= total:
         raise ValueError(f"m must lie in [1, {total}] for {n} frames, got {m}.")
@@ -283,26 +390,44 @@ def pair_from_index(k: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 class ThresholdPlan:
     """Increasing upper-bound candidates for the m-th smallest distance, from a deterministic pair sample.
 
-    The first bound is the sample's order statistic at rank q S + z sd(Binomial(S, q)), so that
-    count(d <= t) >= m fails with a probability of order 1e-7; each later bound doubles that rank (the last is
-    inf). When the sample is all pairs, the first bound is the exact m-th smallest distance.
+    The first bound is the sample's order statistic at rank k = q S + z sd(Binomial(S, q)), so that
+    count(d <= t) >= m fails with a probability of order 1e-7; each later bound doubles k (the last is inf).
+    For the first bound only the k smallest sampled distances matter, and they are at most the k-th smallest
+    squared L2 (an upper bound of DTW), so every sampled pair above that is abandoned early. When the
+    sample is all pairs, the first bound is the exact m-th smallest distance and `sample` holds them all.
     """
 
-    def __init__(self, sample: np.ndarray, m: int, n_frames: int, exhaustive: bool) -> None:
-        self.sorted = np.sort(sample)
+    def __init__(self, w: np.ndarray, i: np.ndarray, j: np.ndarray, m: int, exhaustive: bool) -> None:
+        self._w, self._i, self._j = w, i, j
+        self._lo, self._hi = w.min(axis=1), w.max(axis=1)
         self.m = m
         self.exhaustive = exhaustive
-        size = len(self.sorted)
+        size = len(i)
         if exhaustive:
+            d = _paired_dtw(w, self._lo, self._hi, i, j, np.inf)
+            self.sample: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (d, i, j)
             self.rank = m
-        else:
-            q = m / total_pairs(n_frames)
-            self.rank = int(math.ceil(q * size + SAMPLE_Z * math.sqrt(size * q * (1 - q)) + SAMPLE_Z**2))
+            self.first = float(np.partition(d, m - 1)[m - 1])
+            return
+        self.sample = None
+        q = m / total_pairs(len(w))
+        self.rank = min(
+            size, int(math.ceil(q * size + SAMPLE_Z * math.sqrt(size * q * (1 - q)) + SAMPLE_Z**2))
+        )
+        cap = float(np.partition(_paired_l2(w, i, j), self.rank - 1)[self.rank - 1])
+        cap *= 1.0 + 1e-9  # DTW <= L2 holds in reals; the margin absorbs rounding when they are equal
+        d = _paired_dtw(w, self._lo, self._hi, i, j, cap)
+        self.first = float(np.partition(d, self.rank - 1)[self.rank - 1])
+        if not math.isfinite(self.first):  # cannot happen beyond rounding; stay exact regardless
+            d = _paired_dtw(w, self._lo, self._hi, i, j, np.inf)
+            self.first = float(np.partition(d, self.rank - 1)[self.rank - 1])
 
     def bounds(self) -> Iterator[float]:
-        rank = self.rank
-        while rank <= len(self.sorted):
-            yield float(self.sorted[rank - 1])
+        yield self.first
+        full = np.sort(_paired_dtw(self._w, self._lo, self._hi, self._i, self._j, np.inf))
+        rank = 2 * self.rank
+        while rank <= len(full):
+            yield float(full[rank - 1])
             rank *= 2
         yield math.inf
 
@@ -319,35 +444,129 @@ def sample_pairs(n: int, size: int, seed: int) -> tuple[np.ndarray, np.ndarray, 
     return i, j, False
 
 
-def plan(windows: np.ndarray, m: int, seed: int = 0, sample_size: int = SAMPLE_PAIRS) -> ThresholdPlan:
+def default_sample_size(n: int) -> int:
+    """Pairs sampled for the plan: SAMPLE_PAIRS, but at most ~5% of all pairs (floor 20k) for small N."""
+    return min(SAMPLE_PAIRS, max(20_000, total_pairs(n) // 20))
+
+
+def plan(windows: np.ndarray, m: int, seed: int = 0, sample_size: int | None = None) -> ThresholdPlan:
     """Threshold plan from the exact DTW of a deterministic sample of pairs."""
     w = check_windows(windows)
     m = check_m(m, len(w))
+    sample_size = sample_size or default_sample_size(len(w))
     i, j, exhaustive = sample_pairs(len(w), sample_size, seed)
-    return ThresholdPlan(_paired_dtw(w, i, j), m, len(w), exhaustive)
+    return ThresholdPlan(w, i, j, m, exhaustive)
+
+
+@njit(cache=True)
+def _compact(d: np.ndarray, i: np.ndarray, j: np.ndarray, n: int, kth: float):
+    """(d, key = i * n + j) of every triple with d <= kth, in two linear passes and no index arrays."""
+    size = 0
+    for k in range(d.shape[0]):
+        size += d[k] <= kth
+    out_d = np.empty(size)
+    out_key = np.empty(size, np.int64)
+    c = 0
+    for k in range(d.shape[0]):
+        if d[k] <= kth:
+            out_d[c] = d[k]
+            out_key[c] = np.int64(i[k]) * n + np.int64(j[k])
+            c += 1
+    return out_d, out_key
+
+
+@njit(cache=True, inline="always")
+def _insertion_sort(d: np.ndarray, key: np.ndarray, s0: int, s1: int) -> None:
+    """Sort d[s0:s1], key[s0:s1] in place by (d, key); linear time on nearly sorted input."""
+    for a in range(s0 + 1, s1):
+        dv, kv = d[a], key[a]
+        b = a - 1
+        while b >= s0 and (d[b] > dv or (d[b] == dv and key[b] > kv)):
+            d[b + 1] = d[b]
+            key[b + 1] = key[b]
+            b -= 1
+        d[b + 1] = dv
+        key[b + 1] = kv
+
+
+@njit(cache=True, parallel=True)
+def _sort_pairs(d: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d, key) sorted lexicographically: a counting-sort scatter into ~16-element value buckets
+    (monotone bucket of d >= 0), then each bucket sorted in place, in parallel. ~5x faster than np.argsort
+    on 20 M pairs, and ties come out ordered by key."""
+    size = d.shape[0]
+    out_d = np.empty(size)
+    out_key = np.empty(size, np.int64)
+    if size == 0:
+        return out_d, out_key
+    n_buckets = max(1, size // 16)
+    top = d.max()
+    scale = n_buckets / top if top > 0.0 else 0.0
+    bucket = np.empty(size, np.int64)
+    starts = np.zeros(n_buckets + 1, np.int64)
+    for k in range(size):
+        b = min(int(d[k] * scale), n_buckets - 1)
+        bucket[k] = b
+        starts[b + 1] += 1
+    for b in range(n_buckets):
+        starts[b + 1] += starts[b]
+    fill = starts[:-1].copy()
+    for k in range(size):
+        b = bucket[k]
+        out_d[fill[b]] = d[k]
+        out_key[fill[b]] = key[k]
+        fill[b] += 1
+    for b in prange(n_buckets):
+        s0, s1 = starts[b], starts[b + 1]
+        if s1 - s0 <= 64:
+            _insertion_sort(out_d, out_key, s0, s1)
+            continue
+        # a crowded bucket (skewed or tied distances): by key, then stably by d, in O(n log n)
+        seg_d = out_d[s0:s1].copy()
+        seg_key = out_key[s0:s1].copy()
+        by_key = np.argsort(seg_key)
+        by_d = np.argsort(seg_d[by_key], kind="mergesort")
+        for x in range(s1 - s0):
+            o = by_key[by_d[x]]
+            out_d[s0 + x] = seg_d[o]
+            out_key[s0 + x] = seg_key[o]
+    return out_d, out_key
+
+
+@njit(cache=True)
+def _split_and_weigh(key: np.ndarray, d: np.ndarray, n: int):
+    """(i, j) from the keys and w = 1 - F(d), F the right-continuous empirical CDF of d (ascending)."""
+    m = d.shape[0]
+    w = np.empty(m)
+    out_i = np.empty(m, np.int64)
+    out_j = np.empty(m, np.int64)
+    end = m
+    for k in range(m - 1, -1, -1):
+        if k < m - 1 and d[k] != d[k + 1]:
+            end = k + 1
+        w[k] = 1.0 - end / m
+        out_i[k] = key[k] // n
+        out_j[k] = key[k] % n
+    return out_i, out_j, w
 
 
 def select_smallest(d: np.ndarray, i: np.ndarray, j: np.ndarray, m: int, n_frames: int) -> PositivePairs:
-    """The m smallest (d, i, j) triples, sorted by (d, i, j); equal to TopPairs' result on the same input."""
+    """The m smallest (d, i, j) triples, sorted by (d, i, j); equal to TopPairs' result on the same input.
+
+    Partition, then a bucketed sort of (d, i * N + j) (np.lexsort on three keys would take ~10 s on 10 M
+    pairs).
+    """
     if len(d) < m:
         raise RuntimeError(f"Only {len(d)} of the {m} required pairs were collected.")
+    d = np.ascontiguousarray(d, dtype=np.float64)
+    kth = float(np.partition(d, m - 1)[m - 1]) if len(d) > m else math.inf
+    d, key = _compact(d, np.ascontiguousarray(i), np.ascontiguousarray(j), n_frames, kth)
+    d, key = _sort_pairs(d, key)  # by (d, i, j); only ties at kth can make it longer than m
     if len(d) > m:
-        kth = np.partition(d, m - 1)[m - 1]
-        below = np.flatnonzero(d < kth)
-        ties = np.flatnonzero(d == kth)
-        need = m - len(below)
-        if need < len(ties):
-            ties = ties[np.lexsort((j[ties], i[ties]))[:need]]
-        keep = np.concatenate([below, ties])
-        d, i, j = d[keep], i[keep], j[keep]
-    n = np.int64(n_frames)
-    key = i.astype(np.int64) * n + j.astype(np.int64)
-    order = np.lexsort((key, d))
-    d = np.ascontiguousarray(d[order], dtype=np.float64)
-    key = key[order]
-    i_out, j_out = key // n, key % n
+        d, key = d[:m].copy(), key[:m].copy()
+    out_i, out_j, weight = _split_and_weigh(key, d, n_frames)
     return PositivePairs(
-        i=i_out, j=j_out, distance=d, weight=soft_weights(d), threshold=float(d[-1]), n_frames=n_frames
+        i=out_i, j=out_j, distance=d, weight=weight, threshold=float(d[-1]), n_frames=n_frames
     )
 
 
@@ -375,12 +594,15 @@ class FrameTiles:
 
     def __init__(self, windows: np.ndarray) -> None:
         w = check_windows(windows)
+        self.w = w
+        self.lo = np.ascontiguousarray(w.min(axis=1))  # (N, A) bounding box of each window
+        self.hi = np.ascontiguousarray(w.max(axis=1))
         self.n, self.h, _ = w.shape
         self.r, src = _frame_index(w)
         self.ft = np.ascontiguousarray(w.reshape(-1, w.shape[2])[src].T)
-        per_window = max(1, math.ceil(self.ft.shape[1] / self.n))  # ~1 for sliding windows, H otherwise
-        self.anchor_block = max(4, ANCHOR_BLOCK // per_window)
-        self.candidate_block = max(64, CANDIDATE_BLOCK // per_window)
+        per_window = max(1.0, self.ft.shape[1] / self.n)  # ~1 for sliding windows, H otherwise
+        self.anchor_block = max(4, int(ANCHOR_BLOCK / per_window))
+        self.candidate_block = max(64, int(CANDIDATE_BLOCK / per_window))
         logger.debug("%d windows share %d frames", self.n, self.ft.shape[1])
 
     def items(self, lo: int, hi: int) -> np.ndarray:
@@ -406,13 +628,18 @@ def _item_pairs(items: np.ndarray) -> np.ndarray:
 
 
 def collect_pairs(
-    tiles: FrameTiles, t: float, lo: int = 0, hi: int | None = None, progress: bool = False, desc: str = "DTW pairs"
+    tiles: FrameTiles,
+    t: float,
+    lo: int = 0,
+    hi: int | None = None,
+    progress: bool = False,
+    desc: str = "DTW pairs",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Every pair (i, j) with anchor i in [lo, hi), j > i and DTW d <= t, as (d float64, i int32, j int32)."""
     hi = tiles.n if hi is None else hi
     items = tiles.items(lo, hi)
     sizes = _item_pairs(items)
-    batch = max(8, 8 * numba.get_num_threads())
+    batch = max(16, 32 * numba.get_num_threads())  # tiles per kernel call: few barriers, steady progress
     rate = 0.05  # survivors per pair, adapted as the pass goes
     ds, iis, js = [], [], []
     seen = kept = 0
@@ -449,18 +676,28 @@ def _run_items(tiles: FrameTiles, items: np.ndarray, t: float, cap: int):
     out_d = np.empty(k * cap, np.float64)
     counts = np.zeros(k, np.int64)
     with numba.parallel_chunksize(1):
-        _tile_pass(tiles.ft, tiles.r, items, float(t), cap, out_i, out_j, out_d, counts)
+        _tile_pass(tiles.lo, tiles.hi, tiles.ft, tiles.r, items, float(t), cap, out_i, out_j, out_d, counts)
     return out_d.reshape(k, cap), out_i.reshape(k, cap), out_j.reshape(k, cap), counts
 
 
 def numba_positive_pairs(
-    windows: np.ndarray, m: int, progress: bool = False, n_threads: int | None = None, seed: int = 0
+    windows: np.ndarray,
+    m: int,
+    progress: bool = False,
+    n_threads: int | None = None,
+    seed: int = 0,
+    sample_size: int | None = None,
 ) -> PositivePairs:
-    """Exactly the m smallest-DTW unordered pairs of (N, H, A) windows (same result as the aeon reference)."""
+    """Exactly the m smallest-DTW unordered pairs of (N, H, A) windows (same result as the aeon reference).
+
+    `seed` and `sample_size` only steer the threshold plan (speed), never the result.
+    """
     w = check_windows(windows)
     m = check_m(m, len(w))
     with numba_threads(n_threads):
-        threshold_plan = plan(w, m, seed=seed)
+        threshold_plan = plan(w, m, seed=seed, sample_size=sample_size)
+        if threshold_plan.sample is not None:  # the "sample" already holds every pair
+            return select_smallest(*threshold_plan.sample, m, len(w))
         tiles = FrameTiles(w)
         for t in threshold_plan.bounds():
             d, i, j = collect_pairs(tiles, t, progress=progress)

@@ -14,28 +14,12 @@ import torch
 from torch import Tensor
 
 from .selection import num_positives
+from .torch_dtw import pairwise_dtw
 from .windows import action_windows
 
 logger = logging.getLogger(__name__)
 
-
-def pairwise_dtw(x: Tensor, y: Tensor) -> Tensor:
-    """(B, C) DTW (aeon's: squared Euclidean point cost summed on the optimal monotone path) of x (B, H, A)
-    against y (C, H', A); a dynamic programme over the H x H' grid, vectorised over all pairs."""
-    cost = ((x[:, None, :, None, :] - y[None, :, None, :, :]) ** 2).sum(-1)  # (B, C, H, H')
-    h, w = cost.shape[-2:]
-    inf = torch.full(cost.shape[:2], float("inf"), dtype=cost.dtype, device=cost.device)
-    prev = [inf] * (w + 1)  # row i-1 of the DP, with a leading +inf column
-    for i in range(h):
-        row = [inf]
-        for j in range(w):
-            if i == 0 and j == 0:
-                best = torch.zeros_like(inf)
-            else:
-                best = torch.minimum(torch.minimum(prev[j + 1], row[j]), prev[j])
-            row.append(cost[:, :, i, j] + best)
-        prev = row
-    return prev[w]
+__all__ = ["OnlinePairs", "pairwise_dtw"]
 
 
 @dataclass
