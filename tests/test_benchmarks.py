@@ -33,3 +33,13 @@ def test_inference_benchmark_quick(tmp_path):
     assert proc.returncode == 0, proc.stderr[-4000:]
     text = out.read_text()
     assert "| 2,000 | exact |" in text and "Diffusion Policy" in text
+
+
+@pytest.mark.slow
+def test_pair_cache_benchmark_quick(tmp_path):
+    out = tmp_path / "pairs.md"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pair_cache.py"), "--quick", f"--out={out}"],
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    text = out.read_text()
+    assert "speed-up" in text and "recall" in text
