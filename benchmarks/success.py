@@ -74,7 +74,7 @@ ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp")
 SCALES = {
     "cpu-small": Scale(
         tasks=("pusht",), methods=("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp"), seeds=(0,),
-        episodes={"pusht": 30}, steps=300, dp_steps=300, evals=2, eval_episodes=10, batch_size=64,
+        episodes={"pusht": 30}, steps=800, dp_steps=400, evals=2, eval_episodes=10, batch_size=64,
         image=[48, 48], keypoints=16, dp_down_dims=[64, 128, 256], dp_inference_steps=10,
     ),
     "gpu-full": Scale(
@@ -169,7 +169,8 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
     return [str(BIN / "lerobot-train"), *args, *common]
 
 
-def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Path) -> float:
+def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Path) -> tuple[float, float]:
+    """(success %, mean over episodes of the episode's max reward: Push-T's best goal coverage)."""
     family = task.split("_dyn")[0].split("_rand")[0]
     extra = (
         [f"--env.episode_length={scale.max_episode_steps[family]}"]
@@ -181,7 +182,8 @@ def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Pat
         f"--eval.n_episodes={scale.eval_episodes}", "--eval.batch_size=1", f"--policy.device={scale.device}",
         f"--seed={1000 + seed}", f"--output_dir={out}",
     ], log)  # fmt: skip
-    return float(json.loads((out / "eval_info.json").read_text())["overall"]["pc_success"])
+    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+    return float(overall["pc_success"]), float(overall["avg_max_reward"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                 if method == "knn_imagenet" and weights == "null":
                     logger.info("skipping knn_imagenet: ImageNet weights cannot be fetched here")
                     rows.append({"task": task, "method": method, "seed": seed, "step": None, "success": None,
-                                 "note": "ImageNet weights unavailable"})  # fmt: skip
+                                 "max_reward": None, "note": "ImageNet weights unavailable"})  # fmt: skip
                     continue
                 run_dir = out / "runs" / f"{task}-{method}-s{seed}"
                 if run_dir.exists():
@@ -227,14 +229,14 @@ def main(argv: list[str] | None = None) -> int:
                 run(train_args(method, task, scale, seed, repo_id, root, run_dir, encoder, weights), log)
                 ckpts = sorted(p for p in (run_dir / "checkpoints").iterdir() if p.name != "last")
                 for ck in ckpts:
-                    succ = evaluate(
+                    succ, reward = evaluate(
                         ck / "pretrained_model", task, scale, seed, run_dir / f"eval_{ck.name}", log
                     )
                     note = (
                         "random init (ImageNet unavailable)" if method == "dp" and weights == "null" else ""
                     )
                     rows.append({"task": task, "method": method, "seed": seed, "step": int(ck.name),
-                                 "success": succ, "note": note})  # fmt: skip
+                                 "success": succ, "max_reward": reward, "note": note})  # fmt: skip
                 if method == "class_knn":
                     from lerobot_class.export import export_encoder
 
@@ -251,34 +253,42 @@ def summarize(rows: list[dict]) -> list[dict]:
     for task, method in keys:
         rs = [r for r in rows if r["task"] == task and r["method"] == method]
         if all(r["success"] is None for r in rs):
-            out.append({"task": task, "method": method, "max": None, "final": None, "note": rs[0]["note"]})
+            out.append({"task": task, "method": method, "max": None, "final": None, "reward": None,
+                        "note": rs[0]["note"]})  # fmt: skip
             continue
         seeds = sorted({r["seed"] for r in rs})
         per_seed = [[r for r in rs if r["seed"] == s] for s in seeds]
         mx = sum(max(r["success"] for r in p) for p in per_seed) / len(seeds)
         final = sum(max(p, key=lambda r: r["step"])["success"] for p in per_seed) / len(seeds)
-        out.append({"task": task, "method": method, "max": mx, "final": final, "note": rs[0]["note"],
-                    "seeds": len(seeds)})  # fmt: skip
+        reward = sum(max(p, key=lambda r: r["step"])["max_reward"] for p in per_seed) / len(seeds)
+        out.append({"task": task, "method": method, "max": mx, "final": final, "reward": reward,
+                    "note": rs[0]["note"], "seeds": len(seeds)})  # fmt: skip
     return out
 
 
 def write_outputs(rows: list[dict], scale: Scale, out: Path, seconds: float) -> None:
     with (out / "results.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["task", "method", "seed", "step", "success", "note"])
+        writer = csv.DictWriter(
+            f, fieldnames=["task", "method", "seed", "step", "success", "max_reward", "note"]
+        )
         writer.writeheader()
         writer.writerows(rows)
     summary = summarize(rows)
     machine = f"{platform.machine()}, {os.cpu_count()} cores, device {scale.device}"
     lines = [
-        f"Success rate (%), max over evaluation points / final; {scale.eval_episodes} episodes per point, "
+        f"Success rate (%), max over evaluation points / final, and the final checkpoint's mean per-episode max reward "
+        f"(Push-T: best goal coverage); {scale.eval_episodes} episodes per point, "
         f"{len(scale.seeds)} seed(s); {machine}; {seconds / 60:.1f} min.",
         "",
-        "| task | method | max | final | note |",
-        "|---|---|---:|---:|---|",
+        "| task | method | success max | success final | final max reward | note |",
+        "|---|---|---:|---:|---:|---|",
     ]
     for s in summary:
         fmt = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731
-        lines.append(f"| {s['task']} | {s['method']} | {fmt(s['max'])} | {fmt(s['final'])} | {s['note']} |")
+        reward = "n/a" if s["reward"] is None else f"{s['reward']:.3f}"
+        lines.append(
+            f"| {s['task']} | {s['method']} | {fmt(s['max'])} | {fmt(s['final'])} | {reward} | {s['note']} |"
+        )
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot(rows, out / "success_vs_step.png")
 
