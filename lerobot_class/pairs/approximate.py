@@ -23,6 +23,7 @@ from .fast import (
     SAFETY,
     FrameTiles,
     _cost_tile_cols,
+    _envelope_suffix,
     _pair_dp,
     check_m,
     check_windows,
@@ -63,7 +64,6 @@ def _candidate_pass(w, lo, hi, ft, r, pi, pj, starts, t, out_d):
     runs the same cascade as the exact engine: first + last cell, envelope bound, abandoned DP.
     """
     h = w.shape[1]
-    n_ch = w.shape[2]
     n_frames = ft.shape[1]
     for b in prange(starts.shape[0] - 1):
         s0, s1 = starts[b], starts[b + 1]
@@ -107,18 +107,7 @@ def _candidate_pass(w, lo, hi, ft, r, pi, pj, starts, t, out_d):
                 continue
             if c00 + dm[ri[h - 1] * ncol + rj[h - 1]] > t:
                 continue
-            total = 0.0
-            for p in range(h - 1, -1, -1):
-                e = 0.0
-                for c in range(n_ch):
-                    v = w[i, p, c]
-                    gap = lo[j, c] - v
-                    gap2 = v - hi[j, c]
-                    gap = gap2 if gap2 > gap else gap
-                    if gap > 0.0:
-                        e += gap * gap
-                total += e
-                rest[p] = total
+            total = _envelope_suffix(w[i], lo, hi, j, rest)
             if total * SAFETY > t:
                 continue
             out_d[k] = _pair_dp(dm, ncol, ri, rj, t, rest, prev, cur)

@@ -257,6 +257,29 @@ def _tile_pass(lo, hi, ft, r, items, t, cap, out_i, out_j, out_d, counts):
         counts[k] = cnt
 
 
+@njit(cache=True, inline="always")
+def _envelope_suffix(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, j: int, rest: np.ndarray) -> float:
+    """rest[p] = sum over rows p.. of x's squared distance to window j's bounding box [lo[j], hi[j]].
+
+    Every warping path visits each row of x, so rest[p] lower-bounds the DTW still to pay below row p.
+    Returns rest[0]. One loop order for every caller, so the same pair always gets the same bits.
+    """
+    h, n_ch = x.shape
+    total = 0.0
+    for p in range(h - 1, -1, -1):
+        e = 0.0
+        for c in range(n_ch):
+            v = x[p, c]
+            gap = lo[j, c] - v
+            gap2 = v - hi[j, c]
+            gap = gap2 if gap2 > gap else gap
+            if gap > 0.0:
+                e += gap * gap
+        total += e
+        rest[p] = total
+    return total
+
+
 @njit(cache=True, parallel=True)
 def _paired_dtw(w: np.ndarray, lo: np.ndarray, hi: np.ndarray, pi: np.ndarray, pj: np.ndarray, t: float):
     """DTW of the listed pairs straight from the windows, inf for pairs proven > t (t = inf: all exact).
@@ -285,18 +308,7 @@ def _paired_dtw(w: np.ndarray, lo: np.ndarray, hi: np.ndarray, pi: np.ndarray, p
                 continue
         rest = np.empty(h + 1)
         rest[h] = 0.0
-        total = 0.0
-        for p in range(h - 1, -1, -1):
-            e = 0.0
-            for c in range(n_ch):
-                v = x[p, c]
-                gap = lo[j, c] - v
-                gap2 = v - hi[j, c]
-                gap = gap2 if gap2 > gap else gap
-                if gap > 0.0:
-                    e += gap * gap
-            total += e
-            rest[p] = total
+        total = _envelope_suffix(x, lo, hi, j, rest)
         if total * SAFETY > t:
             continue
         dm = np.empty(h * h)
