@@ -26,20 +26,14 @@ def test_success_benchmark_tiny(tmp_path):
 
 
 @pytest.mark.slow
-def test_inference_benchmark_quick(tmp_path):
-    out = tmp_path / "inference.md"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "inference.py"), "--quick", f"--out={out}"],
+@pytest.mark.parametrize(
+    "script,expected",
+    [("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]), ("pair_cache.py", ["speed-up", "recall"])],
+)
+def test_quick_benchmarks_write_their_table(script, expected, tmp_path):
+    out = tmp_path / "table.md"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick", f"--out={out}"],
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-4000:]
     text = out.read_text()
-    assert "| 2,000 | exact |" in text and "Diffusion Policy" in text
-
-
-@pytest.mark.slow
-def test_pair_cache_benchmark_quick(tmp_path):
-    out = tmp_path / "pairs.md"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "pair_cache.py"), "--quick", f"--out={out}"],
-                          capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    text = out.read_text()
-    assert "speed-up" in text and "recall" in text
+    assert all(e in text for e in expected)
