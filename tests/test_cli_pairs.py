@@ -17,7 +17,9 @@ def test_pairs_command_single_sharded_and_check(pusht_dataset, tmp_path, capsys)
     assert main(["pairs", *base, "--check", f"--cache-dir={single_dir}"]) == 0
     assert "valid" in capsys.readouterr().out
     for k in range(3):
-        assert main(["pairs", *base, f"--cache-dir={sharded_dir}", "--num-shards=3", f"--shard-index={k}"]) == 0
+        assert (
+            main(["pairs", *base, f"--cache-dir={sharded_dir}", "--num-shards=3", f"--shard-index={k}"]) == 0
+        )
     assert main(["pairs", *base, f"--cache-dir={sharded_dir}", "--num-shards=3", "--merge"]) == 0
     single, _ = read_pairs(next(single_dir.glob("*.npz")))
     merged, _ = read_pairs(next(sharded_dir.glob("*.npz")))

@@ -62,12 +62,6 @@ def _quat_axis_angle(axis: tuple[float, float, float], degrees: float) -> np.nda
     return np.concatenate([[np.cos(half)], np.sin(half) * axis_arr / np.linalg.norm(axis_arr)])
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(4)
-    mj.mju_mulQuat(out, np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
-    return out
-
-
 def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     out = np.empty(3)
     mj.mju_rotVecQuat(out, np.asarray(v, dtype=np.float64), np.asarray(q, dtype=np.float64))
