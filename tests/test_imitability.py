@@ -1,0 +1,79 @@
+"""The imitability benchmark: its oracle acts through class_knn's own retrieval, on a real recording."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+pytest.importorskip("gym_pusht")
+import imitability  # noqa: E402
+
+from lerobot_class import retrieval  # noqa: E402
+
+
+def test_oracle_uses_the_policy_retrieval_and_equals_a_literal_knn() -> None:
+    assert imitability.knn_action_chunk is retrieval.knn_action_chunk
+    task = imitability.make_task("pusht", "feedback")
+    demos = imitability.record_demos(task, 1, dart=0.0, seed=2)
+    assert len(demos.keys) == 1 and demos.expert_success == 1.0
+    bank = imitability.OracleBank.build(demos, chunk=16)
+    states, actions = np.concatenate(demos.keys), demos.actions[0]
+    query = states[7] + np.array([3.0, -2.0, 1.0, 0.0, 0.0, 0.0])
+    got = bank.act(query, k=5, tau=0.01)
+
+    # Literal: min-max to [-1, 1], each dimension onto a circle, cosine, top-5, softmax(sim / tau) of chunks.
+    lo, hi = states.min(0), states.max(0)
+    span = np.where(hi - lo > 1e-12, hi - lo, 1.0)
+
+    def circle(x):
+        z = np.clip(2 * (x - lo) / span - 1, -1.5, 1.5) * np.pi / 2
+        return np.concatenate([np.cos(z), np.sin(z)])
+
+    keys = np.stack([circle(s) for s in states])
+    q = circle(query)
+    sims = keys @ q / (np.linalg.norm(keys, axis=1) * np.linalg.norm(q))
+    top = np.argsort(-sims, kind="stable")[:5]
+    w = np.exp((sims[top] - sims[top].max()) / 0.01)
+    w /= w.sum()
+    chunks = np.stack([actions[np.minimum(np.arange(i, i + 16), len(actions) - 1)] for i in top])
+    np.testing.assert_allclose(got, np.einsum("k,kta->ta", w, chunks), rtol=1e-9, atol=1e-6)
+    assert torch.is_tensor(bank.keys) and bank.keys.shape == (len(states), 12)
+
+
+def test_dart_labels_are_clean_and_execution_is_noisy() -> None:
+    """DART: the recorded label is the expert's action in the visited state, the executed one is perturbed."""
+    task = imitability.make_task("pusht", "feedback")
+    clean = imitability.record_demos(task, 1, dart=0.0, seed=3, max_tries=1)
+    noisy = imitability.record_demos(task, 1, dart=8.0, seed=3, max_tries=1)
+    if not noisy.keys:
+        pytest.skip("the noisy episode failed; nothing to compare")
+    assert not np.allclose(clean.keys[0][5], noisy.keys[0][5])  # the noise moved the states
+    from lerobot_class.demos.pusht_feedback import PushTFeedbackExpert
+
+    state = noisy.keys[0][10]
+    label = PushTFeedbackExpert().target(state[:2], np.array([*state[2:4], np.arctan2(state[5], state[4])]))
+    np.testing.assert_allclose(noisy.actions[0][10], label, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_quick_run_prints_one_row_per_task() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "imitability.py"), "--quick", "--tasks", "pusht,aloha_transfer_cube"],
+        capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [
+        line for line in proc.stdout.splitlines() if line.startswith("| pusht") or line.startswith("| aloha")
+    ]
+    assert len(rows) == 3, proc.stdout  # pusht feedback, pusht planner, aloha
+    cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
+    assert all(c[1] == "2" for c in cells)  # two demonstrations each
+    assert cells[-1][0] == "aloha_transfer_cube" and cells[-1][3] == "100%"  # its open-loop plan never fails
