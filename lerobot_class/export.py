@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from .atomic import atomic_folder
 
 logger = logging.getLogger(__name__)
 
@@ -79,18 +78,11 @@ def export_encoder(
     )
     card = class_model_card("class-encoder", policy.config, info["dataset"], steps, how_to_load=how)
 
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=output.parent, prefix=f".{output.name}."))
-    try:
+    with atomic_folder(output) as tmp:  # a killed export leaves the old folder (or none), never half a one
         state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
         save_file(state, str(tmp / ENCODER_WEIGHTS))
         (tmp / ENCODER_CONFIG).write_text(json.dumps(meta, indent=2))
         card.save(str(tmp / "README.md"))
-        if output.exists():
-            shutil.rmtree(output)
-        os.replace(tmp, output)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     if push_to_hub:
         push_encoder(output, repo_id)
     return output
@@ -137,6 +129,13 @@ def check_encoder_folder(folder: str | Path) -> dict[str, Any]:
         raise ValueError(
             f"{folder} is not a CLASS encoder ({ENCODER_CONFIG} has format {meta.get('format')!r})."
         )
+    version = meta.get("version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise ValueError(
+            f"{folder} holds a CLASS encoder of format version {version!r}, written by a newer "
+            f"lerobot_policy_class; this one reads versions up to {FORMAT_VERSION}. Upgrade with "
+            "`pip install -U lerobot_policy_class`."
+        )
     return meta
 
 
@@ -175,11 +174,74 @@ def encoder_state(path_or_repo: str | Path, expected: dict[str, Any] | None = No
     return load_file(str(folder / ENCODER_WEIGHTS)), meta
 
 
+# Blocks per ResNet stage (layer1..layer4) and whether they are bottlenecks -> torchvision's name.
+RESNETS = {
+    ((2, 2, 2, 2), False): "resnet18",
+    ((3, 4, 6, 3), False): "resnet34",
+    ((3, 4, 6, 3), True): "resnet50",
+    ((3, 4, 23, 3), True): "resnet101",
+    ((3, 8, 36, 3), True): "resnet152",
+}
+VISION_FIELDS = ("vision_backbone", "use_group_norm", "spatial_softmax_num_keypoints")
+STATE_FIELDS = ("state_dim", "state_hidden_dim", "state_feature_dim")
+
+
+def weights_architecture(state: dict[str, torch.Tensor]) -> str:
+    """What encoder a state dict's keys describe (e.g. "resnet34 (GroupNorm)"), read from the weights alone."""
+    stages: dict[int, set[int]] = {}
+    for key in state:
+        parts = key.split(".")
+        if (
+            key.startswith("rgb.backbone.")
+            and len(parts) > 4
+            and parts[2] in ("4", "5", "6", "7")
+            and parts[3].isdigit()
+        ):
+            stages.setdefault(int(parts[2]), set()).add(int(parts[3]))
+    if not stages:
+        return "a state MLP" if any(k.startswith("state.") for k in state) else "no known CLASS encoder"
+    blocks = tuple(len(stages.get(i, ())) for i in (4, 5, 6, 7))
+    bottleneck = any(k.startswith("rgb.backbone.") and ".conv3." in k for k in state)
+    name = RESNETS.get((blocks, bottleneck), f"a ResNet with {blocks} blocks per stage")
+    norm = "BatchNorm" if any(k.endswith("running_mean") for k in state) else "GroupNorm"
+    return f"{name} ({norm})"
+
+
+def _architecture(spec: dict[str, Any]) -> str:
+    if spec.get("camera_keys"):
+        norm = "GroupNorm" if spec.get("use_group_norm") else "BatchNorm"
+        return (
+            f"{spec.get('vision_backbone')} ({norm}, {spec.get('spatial_softmax_num_keypoints')} keypoints)"
+        )
+    return f"a state MLP ({spec.get('state_dim')} -> {spec.get('state_hidden_dim')} -> {spec.get('state_feature_dim')})"
+
+
 def load_encoder_weights(encoder: torch.nn.Module, path_or_repo: str | Path, config: Any) -> None:
-    """Load an exported encoder into a freshly built ObservationEncoder of `config`."""
+    """Load an exported encoder into a freshly built ObservationEncoder of `config`.
+
+    An encoder of another architecture is refused by name (both architectures and the flags that match),
+    whether its encoder_config.json says so or only its weights do.
+    """
     spec = encoder_spec(config)
-    state, _ = encoder_state(path_or_repo, expected=spec)
-    encoder.load_state_dict(state, strict=True)
+    state, meta = encoder_state(path_or_repo, expected=spec)
+    theirs = meta["spec"]
+    fields = VISION_FIELDS if spec["camera_keys"] else STATE_FIELDS
+    differ = [k for k in fields if theirs.get(k) != spec[k]]
+    if differ:
+        flags = " ".join(f"--policy.{k}={theirs.get(k)}" for k in differ if k != "state_dim")
+        raise ValueError(
+            f"The CLASS encoder {path_or_repo} is {_architecture(theirs)}, but this config builds "
+            f"{_architecture(spec)}. Build the matching architecture ({flags or 'a dataset with its state'}), "
+            "or use an encoder exported for this one."
+        )
+    try:
+        encoder.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise ValueError(
+            f"The weights in {path_or_repo} belong to another architecture: they are "
+            f"{weights_architecture(state)}, while its {ENCODER_CONFIG} and this config say "
+            f"{_architecture(spec)}. The folder is inconsistent: re-export it with `lerobot-class export`."
+        ) from err
     logger.info("Loaded CLASS encoder weights from %s", path_or_repo)
 
 

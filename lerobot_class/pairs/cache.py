@@ -9,12 +9,11 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_file
 from .selection import PositivePairs
 
 logger = logging.getLogger(__name__)
@@ -44,9 +43,8 @@ def _checksum(arrays: dict[str, np.ndarray]) -> str:
 
 
 def write_pairs(path: str | Path, pairs: PositivePairs, fingerprint: str) -> Path:
-    """Write atomically: a temporary file in the same folder, fsync, then rename over `path`."""
+    """Write atomically (`lerobot_class.atomic`): a reader sees the old file or the whole new one."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {name: getattr(pairs, name) for name in _ARRAYS}
     meta = {
         "version": CACHE_VERSION,
@@ -55,16 +53,8 @@ def write_pairs(path: str | Path, pairs: PositivePairs, fingerprint: str) -> Pat
         "n_frames": pairs.n_frames,
         "checksum": _checksum(arrays),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
     return path
 
 

@@ -12,12 +12,12 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_file
 from .fast import (
     FrameTiles,
     check_m,
@@ -118,7 +118,7 @@ def build_shard(
 
     `settings_fingerprint` (chosen by the caller: dataset, horizon, quantile, scale...) is stored and checked
     by `merge_shards`. An existing valid shard with the same settings is kept (resume); a corrupt or
-    mismatching one is rebuilt. The file appears atomically (temporary file + os.replace).
+    mismatching one is rebuilt. The file appears atomically (`lerobot_class.atomic`).
     """
     w = check_windows(windows)
     n = len(w)
@@ -156,22 +156,15 @@ def build_shard(
     i, j = i.astype(index_dtype, copy=False), j.astype(index_dtype, copy=False)
     meta["n_pairs"] = len(d)
     meta_json = json.dumps(meta, sort_keys=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(
-                f,
-                meta=np.array(meta_json),
-                i=i,
-                j=j,
-                distance=d,
-                checksum=np.array(_checksum(meta_json, i, j, d)),
-            )
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path) as f:
+        np.savez(
+            f,
+            meta=np.array(meta_json),
+            i=i,
+            j=j,
+            distance=d,
+            checksum=np.array(_checksum(meta_json, i, j, d)),
+        )
     logger.info(
         "Shard %d/%d: rows [%d, %d), %d pairs <= %.6g -> %s",
         shard_index,
