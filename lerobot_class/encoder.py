@@ -6,8 +6,11 @@ The vision encoder's submodules are named `backbone` and `pool` exactly as in Le
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import functools
 import logging
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -20,6 +23,82 @@ from torch import Tensor, nn
 from .configuration_class_knn import ClassKnnConfig
 
 logger = logging.getLogger(__name__)
+
+
+CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")  # x86 AVX512-BF16 / AMX, aarch64 BF16 (e.g. Graviton3)
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags: PyTorch's own cpuinfo where this torch has it, else /proc/cpuinfo."""
+    get_capabilities = getattr(torch.cpu, "get_capabilities", None)
+    if get_capabilities is not None:
+        try:
+            return frozenset(k for k, v in get_capabilities().items() if v is True)
+        except Exception:  # noqa: BLE001 (an old or unusual build: fall back to the kernel's view)
+            pass
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return frozenset()
+    flags: set[str] = set()
+    for line in text.splitlines():
+        if line.startswith(("flags", "Features")):
+            flags.update(line.split(":", 1)[1].split())
+    return frozenset(flags)
+
+
+def bf16_autocast_support(device: torch.device | str) -> tuple[bool, str]:
+    """Whether bf16 autocast speeds training up on `device`, and why (for the log).
+
+    Only native bf16 counts: CUDA devices that support it, CPUs with bf16 instructions through oneDNN. On a
+    CPU without them PyTorch emulates bf16, which is slower than fp32.
+    """
+    device = torch.device(device)
+    if device.type == "cuda":
+        ok = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        return ok, "CUDA bf16" if ok else "this CUDA device has no bf16"
+    if device.type == "cpu":
+        if not torch.backends.mkldnn.is_available():
+            return False, "this torch build has no oneDNN (mkldnn)"
+        native = sorted(set(CPU_BF16_FLAGS) & _cpu_flags())
+        if native:
+            return True, f"CPU with native bf16 ({', '.join(native)})"
+        return False, "this CPU has no native bf16 (no avx512_bf16 / amx_bf16 / bf16 flag)"
+    return False, f"bf16 autocast is not used on {device.type!r}"
+
+
+_logged_choices: set[str] = set()
+
+
+def _log_once(message: str) -> None:
+    if message not in _logged_choices:
+        _logged_choices.add(message)
+        logger.info(message)
+
+
+def training_autocast(enabled: bool, device: torch.device | str) -> contextlib.AbstractContextManager:
+    """The context of the pretraining forward: bf16 autocast when `enabled` and supported, else a no-op.
+
+    An autocast already active on the device (lerobot-train's `--policy.use_amp=true`, i.e. accelerate's
+    mixed precision) is left in charge: nesting ours would silently override its dtype.
+    """
+    device = torch.device(device)
+    if torch.is_autocast_enabled(device.type):
+        dtype = torch.get_autocast_dtype(device.type)
+        _log_once(f"class_knn training precision: the caller's {dtype} autocast on {device.type} (use_amp).")
+        return contextlib.nullcontext()
+    if not enabled:
+        _log_once("class_knn training precision: fp32 (train_bf16=false).")
+        return contextlib.nullcontext()
+    ok, why = bf16_autocast_support(device)
+    if not ok:
+        _log_once(f"class_knn training precision: fp32, train_bf16 skipped: {why}.")
+        return contextlib.nullcontext()
+    _log_once(
+        f"class_knn training precision: bf16 autocast ({why}); the loss, the bank and acting stay fp32."
+    )
+    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def build_resnet_trunk(backbone: str, weights: str | None, use_group_norm: bool) -> nn.Sequential:
@@ -48,6 +127,40 @@ def build_resnet_trunk(backbone: str, weights: str | None, use_group_norm: bool)
     return trunk
 
 
+def random_crop_offsets(
+    n: int, image_hw: tuple[int, int], crop_hw: tuple[int, int], device: torch.device | str = "cpu"
+) -> Tensor:
+    """(n, 2) independent uniform (top, left) offsets, each over its full valid range [0, H - h] x [0, W - w].
+
+    Drawn in one call (as torchvision's RandomCrop would draw them one sample at a time).
+    """
+    (height, width), (h, w) = image_hw, crop_hw
+    if h > height or w > width:
+        raise ValueError(
+            f"Crop {crop_hw} is larger than the image {image_hw}: lower --policy.crop_ratio or set "
+            "--policy.crop_shape to at most the (resized) image size."
+        )
+    span = torch.tensor([height - h + 1, width - w + 1], device=device)
+    offsets = (torch.rand(n, 2, device=device) * span).long()
+    return torch.minimum(offsets, span - 1)  # rand() < 1, but guard the float rounding at the top end
+
+
+def batched_crop(x: Tensor, offsets: Tensor, crop_hw: tuple[int, int]) -> Tensor:
+    """(N, C, H, W) -> (N, C, h, w): sample k cropped at `offsets[k] = (top, left)`, one gather for all samples.
+
+    Replaces a Python loop of per-sample slices, whose per-call overhead showed at training batch sizes.
+    """
+    n, c = x.shape[:2]
+    h, w = crop_hw
+    dev = x.device
+    offsets = offsets.to(dev)
+    rows = offsets[:, 0, None] + torch.arange(h, device=dev)  # (N, h)
+    cols = offsets[:, 1, None] + torch.arange(w, device=dev)  # (N, w)
+    samples = torch.arange(n, device=dev)[:, None, None, None]
+    channels = torch.arange(c, device=dev)[None, :, None, None]
+    return x[samples, channels, rows[:, None, :, None], cols[:, None, None, :]]
+
+
 class ImageAugment(nn.Module):
     """Resize to the trained size if needed, then random crop + Gaussian noise in training, center crop otherwise."""
 
@@ -56,10 +169,15 @@ class ImageAugment(nn.Module):
     ):
         super().__init__()
         self.target_hw = tuple(resize_shape or image_hw)
-        self.do_crop = tuple(crop_shape) != self.target_hw
-        self.random_crop = torchvision.transforms.RandomCrop(crop_shape)
+        self.crop_hw = tuple(crop_shape)
+        self.do_crop = self.crop_hw != self.target_hw
         self.center_crop = torchvision.transforms.CenterCrop(crop_shape)
         self.noise_std = noise_std
+
+    def random_crop(self, x: Tensor) -> Tensor:
+        """One independent crop offset per sample (as a per-sample torchvision RandomCrop), batched."""
+        offsets = random_crop_offsets(x.shape[0], tuple(x.shape[-2:]), self.crop_hw, device=x.device)
+        return batched_crop(x, offsets, self.crop_hw)
 
     def forward(self, x: Tensor, augment: bool) -> Tensor:
         if tuple(x.shape[-2:]) != self.target_hw:
@@ -67,8 +185,7 @@ class ImageAugment(nn.Module):
             # pusht env renders 384x384 where lerobot/pusht holds 96x96): bring it to the trained size.
             x = F.interpolate(x, size=self.target_hw, mode="bilinear", antialias=True, align_corners=False)
         if self.do_crop:
-            # One crop offset per sample (torchvision's RandomCrop draws one per call).
-            x = torch.stack([self.random_crop(img) for img in x]) if augment else self.center_crop(x)
+            x = self.random_crop(x) if augment else self.center_crop(x)
         if augment and self.noise_std > 0:
             x = x + self.noise_std * torch.randn_like(x)
         return x
@@ -84,9 +201,18 @@ class RgbEncoder(nn.Module):
         c = config.image_shape[0]
         feature_map_shape = get_output_shape(self.backbone, (1, c, *config.crop_hw))[1:]
         self.pool = SpatialSoftmax(feature_map_shape, num_kp=config.spatial_softmax_num_keypoints)
+        # NHWC input: oneDNN and tensor cores then run NHWC convolutions. The weights stay contiguous, so every
+        # optimizer's state (momentum buffers follow the weights' layout) can be saved to safetensors.
+        self.channels_last = config.channels_last
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.flatten(self.pool(self.backbone(x)), start_dim=1)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        features = self.backbone(x)
+        # Keypoints in fp32 even under bf16 autocast: their softmax-weighted coordinates are z itself, and bf16
+        # (8 bits of mantissa) would quantise them to ~0.5 % of the image. The pool is a small share of the cost.
+        with torch.autocast(features.device.type, enabled=False):
+            return torch.flatten(self.pool(features.float()), start_dim=1)
 
 
 class StateEncoder(nn.Module):
