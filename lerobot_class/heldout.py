@@ -1,0 +1,102 @@
+"""A cheap learning signal: kNN retrieval error on held-out episodes, computed from the bank itself.
+
+At every checkpoint the policy re-encodes the training dataset into its bank anyway. Using the last
+episodes' frames as queries against a bank of the other episodes tells whether the encoder is learning
+(the error should fall below the same figure for the untrained encoder) without running a simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .retrieval import knn_action_chunk
+
+HELDOUT_FILE = "heldout_retrieval.json"
+
+
+def heldout_episodes(episode_index: np.ndarray, holdout_fraction: float) -> np.ndarray:
+    """The held-out episode ids: the last ceil(fraction * n_episodes), at least 1 and at most n - 1.
+
+    "Last" means the highest episode ids. Raises ValueError when there are fewer than 2 episodes (no bank
+    would be left) or the fraction is outside (0, 1).
+    """
+    if not 0.0 < holdout_fraction < 1.0:
+        raise ValueError(f"holdout_fraction must lie strictly between 0 and 1, got {holdout_fraction}.")
+    episodes = np.unique(np.asarray(episode_index))
+    if len(episodes) < 2:
+        raise ValueError(
+            f"The held-out retrieval error needs at least 2 episodes (queries and a bank), the dataset has "
+            f"{len(episodes)}. Record more episodes or set --policy.heldout_fraction=0 to disable it."
+        )
+    # The small epsilon keeps float products such as 0.1 * 30 = 3.0000000000000004 from rounding up.
+    n_held = min(max(1, math.ceil(holdout_fraction * len(episodes) - 1e-9)), len(episodes) - 1)
+    return episodes[-n_held:]
+
+
+@torch.no_grad()
+def heldout_retrieval_error(
+    keys: Tensor,
+    chunks: Tensor,
+    episode_index: np.ndarray | Tensor,
+    k: int,
+    temperature: float,
+    holdout_fraction: float = 0.1,
+    query_batch_size: int = 512,
+) -> dict[str, Any]:
+    """Error of the policy's kNN prediction for held-out frames, retrieved from a bank of the other episodes.
+
+    keys (N, D) and chunks (N, T, A) are the bank rows in dataset order, `episode_index` (N,) their episodes.
+    Each query frame's chunk is predicted exactly as the policy acts (`knn_action_chunk`: cosine top-k,
+    softmax(sim / temperature) weights; the exact search, whatever `retrieval_index` says) and compared
+    with its true normalised chunk. `chunk_mae` is the mean absolute difference and `chunk_mse` the mean
+    squared difference, both over every query, chunk step and action dimension, in normalised units
+    (min-max actions lie in [-1, 1]).
+    """
+    episode_index = np.asarray(torch.as_tensor(episode_index).cpu())
+    if len(episode_index) != len(keys) or len(keys) != len(chunks):
+        raise ValueError(
+            f"keys ({len(keys)}), chunks ({len(chunks)}) and episode_index ({len(episode_index)}) must "
+            "hold one row per frame, in the same order."
+        )
+    held = heldout_episodes(episode_index, holdout_fraction)
+    is_query = torch.from_numpy(np.isin(episode_index, held)).to(keys.device)
+    bank_keys, bank_chunks = keys[~is_query], chunks[~is_query]
+    query_keys, query_chunks = keys[is_query], chunks[is_query]
+    abs_sum = sq_sum = 0.0
+    for start in range(0, len(query_keys), query_batch_size):
+        stop = start + query_batch_size
+        pred = knn_action_chunk(query_keys[start:stop], bank_keys, bank_chunks, k, temperature)
+        diff = (pred - query_chunks[start:stop]).double()
+        abs_sum += float(diff.abs().sum())
+        sq_sum += float(diff.square().sum())
+    n_values = query_chunks.numel()
+    return {
+        "chunk_mae": abs_sum / n_values,
+        "chunk_mse": sq_sum / n_values,
+        "n_queries": len(query_keys),
+        "n_bank": len(bank_keys),
+        "heldout_episodes": [int(e) for e in held],
+    }
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write `data` as JSON to `path` through a temporary file in the same folder and an atomic rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

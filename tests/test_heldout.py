@@ -1,0 +1,186 @@
+"""The held-out retrieval metric: against a literal loop, the split by whole last episodes, checkpoints."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import preprocessed_batch, tiny_config
+
+from lerobot_class import ClassKnnConfig
+from lerobot_class.heldout import HELDOUT_FILE, heldout_episodes, heldout_retrieval_error
+
+
+def literal_heldout_error(keys, chunks, episode_index, held, k, tau):
+    """Per query frame: cosine to every bank key, top-k, softmax(sim / tau), weighted chunk, error."""
+    keys, chunks = keys.tolist(), chunks.tolist()
+    bank = [j for j, e in enumerate(episode_index) if e not in held]
+    queries = [i for i, e in enumerate(episode_index) if e in held]
+
+    def cos(a, b):
+        return sum(x * y for x, y in zip(a, b, strict=True)) / math.sqrt(
+            sum(x * x for x in a) * sum(y * y for y in b)
+        )
+
+    abs_err, sq_err, n = 0.0, 0.0, 0
+    for i in queries:
+        sims = sorted(((cos(keys[i], keys[j]), j) for j in bank), reverse=True)[:k]
+        z = sum(math.exp(s / tau) for s, _ in sims)
+        for t in range(len(chunks[i])):
+            for a in range(len(chunks[i][t])):
+                pred = sum(math.exp(s / tau) / z * chunks[j][t][a] for s, j in sims)
+                abs_err += abs(pred - chunks[i][t][a])
+                sq_err += (pred - chunks[i][t][a]) ** 2
+                n += 1
+    return abs_err / n, sq_err / n, len(queries), len(bank)
+
+
+@pytest.mark.parametrize("query_batch_size", [512, 3])
+def test_error_equals_a_literal_loop(query_batch_size):
+    g = torch.Generator().manual_seed(0)
+    lengths = [5, 3, 6, 4, 7, 2, 5, 4, 3, 6]
+    episode_index = np.repeat(np.arange(len(lengths)), lengths)
+    n = len(episode_index)
+    keys = torch.randn(n, 6, generator=g, dtype=torch.float64)
+    chunks = torch.rand(n, 3, 2, generator=g, dtype=torch.float64) * 2 - 1
+    out = heldout_retrieval_error(
+        keys, chunks, episode_index, k=4, temperature=0.1, holdout_fraction=0.2,
+        query_batch_size=query_batch_size,
+    )  # fmt: skip
+    mae, mse, n_q, n_b = literal_heldout_error(keys, chunks, episode_index, {8, 9}, k=4, tau=0.1)
+    assert out["heldout_episodes"] == [8, 9]
+    assert (out["n_queries"], out["n_bank"]) == (n_q, n_b) == (9, n - 9)
+    assert out["chunk_mae"] == pytest.approx(mae, rel=1e-9)
+    assert out["chunk_mse"] == pytest.approx(mse, rel=1e-9)
+    assert mae > 0.05  # a random bank does not predict random chunks: the comparison is not vacuous
+
+
+def test_a_query_never_retrieves_its_own_episode():
+    """Two episodes that are exact copies of each other: a held-out query finds its twin (error 0) only
+    because the twin is in the bank; its own frames (also exact matches) are not."""
+    g = torch.Generator().manual_seed(1)
+    keys = torch.randn(4, 5, generator=g, dtype=torch.float64)
+    chunks = torch.randn(4, 2, 3, generator=g, dtype=torch.float64)
+    keys, chunks = torch.cat([keys, keys]), torch.cat([chunks, chunks])
+    episode_index = np.array([0] * 4 + [1] * 4)
+    out = heldout_retrieval_error(keys, chunks, episode_index, k=1, temperature=0.01, holdout_fraction=0.1)
+    assert out["chunk_mae"] == pytest.approx(0.0, abs=1e-12)
+    # Swap the bank episode's chunks: the prediction now comes from the other episode, not the query's own.
+    out = heldout_retrieval_error(
+        keys, torch.cat([chunks[:4] + 1.0, chunks[4:]]), episode_index, k=1, temperature=0.01
+    )
+    assert out["chunk_mae"] == pytest.approx(1.0, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("n_episodes", "fraction", "n_held"),
+    [(2, 0.1, 1), (10, 0.1, 1), (11, 0.1, 2), (30, 0.1, 3), (3, 0.9, 2), (20, 0.25, 5)],
+)
+def test_split_is_the_last_whole_episodes(n_episodes, fraction, n_held):
+    rng = np.random.default_rng(0)
+    episode_index = rng.permutation(np.repeat(np.arange(n_episodes), 3))  # rows in any order
+    held = heldout_episodes(episode_index, fraction)
+    assert held.tolist() == list(range(n_episodes - n_held, n_episodes))
+
+
+def test_one_episode_or_a_bad_fraction_is_a_clear_error():
+    with pytest.raises(ValueError, match="at least 2 episodes.*heldout_fraction=0"):
+        heldout_episodes(np.zeros(5, dtype=np.int64), 0.1)
+    with pytest.raises(ValueError, match="strictly between 0 and 1"):
+        heldout_episodes(np.arange(5), 1.0)
+    with pytest.raises(ValueError, match="heldout_fraction must lie in"):
+        ClassKnnConfig(pretrained_backbone_weights=None, heldout_fraction=1.0)
+
+
+def dataset_episode_index(repo_id, root) -> np.ndarray:
+    """The dataset's episode of every frame, read through LeRobot (independently of the policy)."""
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset(repo_id, root=root)
+    cols = ds.hf_dataset.with_format("numpy", columns=["index", "episode_index"])[:]
+    assert np.array_equal(cols["index"], np.arange(len(cols["index"])))
+    return cols["episode_index"]
+
+
+def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_meta, tmp_path):
+    """The untrained figure is that of a twin policy with the same initial weights that never trained."""
+    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+
+    repo_id, root = pusht_dataset
+    # Keys from the image alone and smooth weights: any change of the encoder moves the figure.
+    cfg = dict(k_nn=3, tau_nn=0.5, use_state_in_keys=False)  # 48x48: a 2x2 feature map (32x32: 1x1)
+    torch.manual_seed(0)
+    policy = ClassKnnPolicy(tiny_config(pusht_meta, **cfg), dataset_meta=pusht_meta)
+    torch.manual_seed(0)
+    twin = ClassKnnPolicy(tiny_config(pusht_meta, **cfg), dataset_meta=pusht_meta)
+    with torch.no_grad():  # "training": move the weights; the EMA's first update copies them
+        for p in policy.encoder.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    policy.update()
+
+    rng = torch.get_rng_state()
+    policy._untrained_bank_keys()
+    assert torch.equal(torch.get_rng_state(), rng), "the untrained pass must not move training's RNG"
+
+    policy.save_pretrained(tmp_path / "ckpt")
+    saved = json.loads((tmp_path / "ckpt" / HELDOUT_FILE).read_text())
+    episodes = dataset_episode_index(repo_id, root)
+    twin.refresh_bank(progress=False)
+    for name, bank in [("trained", policy), ("untrained", twin)]:
+        ref = heldout_retrieval_error(bank.bank_keys, bank.bank_chunks, episodes, k=3, temperature=0.5)
+        assert saved[name]["chunk_mae"] == pytest.approx(ref["chunk_mae"], rel=1e-5), name
+        assert saved[name]["chunk_mse"] == pytest.approx(ref["chunk_mse"], rel=1e-5), name
+        assert saved[name]["n_queries"] == 24 and saved[name]["n_bank"] == 48
+    assert saved["trained"]["chunk_mae"] != pytest.approx(saved["untrained"]["chunk_mae"], rel=1e-3)
+
+    # forward reports the latest figures, which lerobot-train logs with its other training metrics.
+    batch = preprocessed_batch(repo_id, root, policy)
+    _, out = policy.forward(batch)
+    assert out["heldout_chunk_err"] == saved["trained"]["chunk_mae"]
+    assert out["heldout_chunk_err_untrained"] == saved["untrained"]["chunk_mae"]
+
+    # A policy that never trained: its bank is the untrained encoding, the two figures coincide.
+    twin.save_pretrained(tmp_path / "twin")
+    same = json.loads((tmp_path / "twin" / HELDOUT_FILE).read_text())
+    assert same["trained"] == same["untrained"]
+    assert same["untrained"]["chunk_mae"] == pytest.approx(saved["untrained"]["chunk_mae"], rel=1e-5)
+
+
+def test_disabled_with_fraction_zero(pusht_meta, tmp_path):
+    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+
+    policy = ClassKnnPolicy(tiny_config(pusht_meta, heldout_fraction=0.0), dataset_meta=pusht_meta)
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert (tmp_path / "ckpt" / "model.safetensors").exists()
+    assert not (tmp_path / "ckpt" / HELDOUT_FILE).exists()
+    assert policy._initial_encoder_state is None
+
+
+@pytest.mark.slow
+def test_lerobot_train_writes_the_metric_at_every_checkpoint(pusht_dataset, tmp_path):
+    from test_e2e import BIN, run
+
+    repo_id, root = pusht_dataset
+    out = tmp_path / "train"
+    proc = run([
+        str(BIN / "lerobot-train"), "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
+        "--policy.device=cpu", "--batch_size=8", "--steps=3", "--save_freq=2", "--log_freq=1",
+        "--num_workers=0", f"--output_dir={out}", "--policy.pair_quantile=0.05", "--policy.k_nn=4",
+        "--policy.spatial_softmax_num_keypoints=8", "--policy.resize_shape=[48,48]",
+    ])  # fmt: skip
+    figures = {}
+    for step in ("000002", "000003"):
+        saved = json.loads((out / "checkpoints" / step / "pretrained_model" / HELDOUT_FILE).read_text())
+        for name in ("trained", "untrained"):
+            assert math.isfinite(saved[name]["chunk_mae"]) and saved[name]["chunk_mae"] > 0
+            assert saved[name]["n_queries"] == 24 and saved[name]["n_bank"] == 48
+        figures[step] = saved
+    # The untrained reference is computed once and reused; the trained one follows the encoder.
+    assert figures["000002"]["untrained"] == figures["000003"]["untrained"]
+    # Step 3's training log line (after the step-2 checkpoint) carries the figure beside the loss.
+    log = proc.stdout + proc.stderr
+    assert "heldout_chunk_err:" in log and "heldout_chunk_err_untrained:" in log
