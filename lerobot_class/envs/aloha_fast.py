@@ -5,12 +5,20 @@ step, but the gymnasium env only returns ``top``. With software rendering that i
 camera, so two thirds of each step is wasted. The classes here reuse gym_aloha's env and tasks
 unchanged except for ``get_observation``, which renders only the requested cameras, so physics,
 rewards, ``agent_pos`` and the pixels of the rendered cameras stay identical to the stock env.
+
+They also render directly at ``observation_height x observation_width`` (LeRobot's convention; stock
+gym_aloha always renders 480x640). Rendering is render-only state: the physics of a reduced-size env is
+bit-identical to the stock env. With software rendering most of a frame's cost is the 4096x4096 shadow
+map, not the pixels, so by default the shadow map shrinks with the image (same shadow texels per pixel,
+``scaled_shadow_size``): at 480x640 it stays 4096 and the pixels equal the stock env's.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
+import math
+import numbers
 from typing import Any
 
 import gymnasium
@@ -49,6 +57,20 @@ FAST_ENV_IDS: dict[str, str] = {
 
 # Same episode limit as gym_aloha's own registration, so `gymnasium.make` defaults match.
 _STOCK_MAX_EPISODE_STEPS = 300
+
+#: gym_aloha's image size (height, width) and the shadow map size of its scene XML.
+STOCK_IMAGE_SIZE: tuple[int, int] = (480, 640)
+STOCK_SHADOW_SIZE = 4096
+_MIN_SHADOW_SIZE = 256
+
+
+def scaled_shadow_size(height: int, width: int) -> int:
+    """Shadow map size giving a ``height x width`` image the stock 480x640 image's shadow texels per pixel.
+
+    Never above the stock size (a larger image keeps the stock map) nor below 256 (blocky shadows).
+    """
+    scale = max(height / STOCK_IMAGE_SIZE[0], width / STOCK_IMAGE_SIZE[1])
+    return max(_MIN_SHADOW_SIZE, min(STOCK_SHADOW_SIZE, math.ceil(STOCK_SHADOW_SIZE * scale)))
 
 
 class _CameraSubsetMixin:
@@ -91,11 +113,20 @@ class FastAlohaEnv(AlohaEnv):
     env exactly. Extra cameras appear next to ``top`` (under ``pixels`` for ``pixels_agent_pos``).
     ``obs_type="agent_pos"`` (not in stock gym_aloha) renders nothing and returns ``{"agent_pos": ...}``:
     the fastest way to check whether a joint trajectory succeeds.
-    Images are rendered at ``observation_height x observation_width``; stock gym_aloha always renders
-    480x640 whatever those are set to, so the two agree only at the default size.
+    Images are rendered directly at ``observation_height x observation_width`` (the offscreen framebuffer
+    grows if that exceeds the XML's 640x480); stock gym_aloha always renders 480x640 whatever those are
+    set to, so the two agree only at the default size. ``shadow_size`` (None: ``scaled_shadow_size``)
+    sets the scene's shadow map, a render-only setting; pass 4096 for the stock map at any size, or 0 for
+    no shadows (~2x faster again on software rendering, but a visibly different, flatter image).
     """
 
-    def __init__(self, task: str, cameras: tuple[str, ...] | list[str] = ("top",), **kwargs: Any) -> None:
+    def __init__(
+        self,
+        task: str,
+        cameras: tuple[str, ...] | list[str] = ("top",),
+        shadow_size: int | None = None,
+        **kwargs: Any,
+    ) -> None:
         cameras = tuple(cameras)
         obs_type = kwargs.get("obs_type", "pixels")
         if obs_type == "agent_pos":
@@ -107,9 +138,21 @@ class FastAlohaEnv(AlohaEnv):
             raise ValueError(f"Unknown camera(s) {unknown}; known: {KNOWN_CAMERAS}")
         if len(set(cameras)) != len(cameras):
             raise ValueError(f"Duplicate cameras in {cameras}")
+        height = kwargs.get("observation_height", STOCK_IMAGE_SIZE[0])
+        width = kwargs.get("observation_width", STOCK_IMAGE_SIZE[1])
+        for name, value in (("observation_height", height), ("observation_width", width)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
+                raise ValueError(f"{name} must be a positive int (pixels), got {value!r}")
+        if shadow_size is not None and (
+            isinstance(shadow_size, bool) or not isinstance(shadow_size, numbers.Integral) or shadow_size < 0
+        ):
+            raise ValueError(
+                f"shadow_size must be an int >= 0 (0: no shadows) or None (scaled), got {shadow_size!r}"
+            )
         # AlohaEnv.__init__ builds the task via _make_env_task, which needs these attributes.
         self.cameras = cameras
-        self._image_size = (kwargs.get("observation_height", 480), kwargs.get("observation_width", 640))
+        self._image_size = (int(height), int(width))
+        self.shadow_size = scaled_shadow_size(*self._image_size) if shadow_size is None else int(shadow_size)
         super().__init__(task, **kwargs)
         self.observation_space = self._build_observation_space()
 
@@ -142,11 +185,25 @@ class FastAlohaEnv(AlohaEnv):
             raise NotImplementedError(f"FastAlohaEnv supports {sorted(by_internal)}, got {task_name!r}")
         xml, task_cls = by_internal[task_name]
         physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / xml))
+        self._configure_rendering(physics)
         task = _make_task(task_cls, self.cameras, *self._image_size)
         # Same construction as gym_aloha: the time limit is left to gymnasium's TimeLimit wrapper.
         return control.Environment(
             physics, task, float("inf"), control_timestep=DT, n_sub_steps=None, flat_observation=False
         )
+
+    def _configure_rendering(self, physics: mujoco.Physics) -> None:
+        """Render-only model fields, read when the GL context is made (at the first render, not yet)."""
+        visual = physics.model.vis
+        height, width = self._image_size
+        # The framebuffer caps every render of this physics, env.render()'s visualization size included.
+        need_h = max(height, self.visualization_height)
+        need_w = max(width, self.visualization_width)
+        if need_h > visual.global_.offheight or need_w > visual.global_.offwidth:
+            logger.debug("Offscreen framebuffer grown to %dx%d", need_h, need_w)
+            visual.global_.offheight = max(visual.global_.offheight, need_h)
+            visual.global_.offwidth = max(visual.global_.offwidth, need_w)
+        visual.quality.shadowsize = self.shadow_size
 
     def _format_raw_obs(self, raw_obs: dict) -> dict:
         if self.obs_type == "agent_pos":
@@ -182,7 +239,8 @@ def make_aloha_env(
 ) -> gymnasium.Env:
     """Like ``gymnasium.make("gym_aloha/" + task, obs_type=obs_type, **kwargs)`` but renders only ``cameras``.
 
-    ``kwargs`` go to ``gymnasium.make`` (e.g. ``max_episode_steps=400`` as LeRobot uses, ``render_mode``).
+    ``kwargs`` go to ``gymnasium.make`` (e.g. ``max_episode_steps=400`` as LeRobot uses, ``render_mode``,
+    ``observation_height=120, observation_width=160`` for a reduced-size image, ``shadow_size``).
     """
     task = task.removeprefix("gym_aloha/")
     if task not in FAST_ENV_IDS:

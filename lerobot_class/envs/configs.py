@@ -5,6 +5,9 @@
 | `pusht_rand_color` | Push-T, per-episode random colours (paper Rand-Color), 96x96            |
 | `aloha_fast`       | Aloha (`--env.task`), stock physics and pixels, renders only `top`      |
 | `aloha_dyn_cam`    | Aloha transfer cube, top view rotating per step (paper Dyn-Cam)         |
+
+Both Aloha types render `top` directly at `--env.observation_height` x `--env.observation_width`
+(default 480x640, e.g. 120x160 for CPU runs) and their policy features follow that size.
 | `fetch_push`       | gymnasium-robotics FetchPush, 96x96 image (the `robotics` extra)        |
 | `fetch_push_dyn_cam` | FetchPush, camera moving on a sphere around the table (Dyn-Cam)       |
 """
@@ -54,10 +57,25 @@ class PushtRandColorEnv(_ProjectEnv, PushtEnv):
         return {"PushT-v0": PUSHT_RAND_COLOR_ID}
 
 
+class _SizedAloha:
+    """Passes LeRobot's `observation_height/width` to the env (stock `aloha` leaves them out of gym_kwargs)."""
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {
+            **super().gym_kwargs,  # type: ignore[misc]
+            "observation_height": self.observation_height,  # type: ignore[attr-defined]
+            "observation_width": self.observation_width,  # type: ignore[attr-defined]
+        }
+
+
 @EnvConfig.register_subclass("aloha_fast")
 @dataclass
-class AlohaFastEnv(_ProjectEnv, AlohaEnv):
-    """Stock gym_aloha rendering only the camera the policy consumes (top): same pixels, ~3x the steps/s."""
+class AlohaFastEnv(_SizedAloha, _ProjectEnv, AlohaEnv):
+    """Stock gym_aloha rendering only the camera the policy consumes (top): same physics, ~3x the steps/s.
+
+    At the default 480x640 the pixels equal the stock env's; `observation_height/width` render smaller.
+    """
 
     task: str | None = "AlohaTransferCube-v0"
 
@@ -70,7 +88,7 @@ class AlohaFastEnv(_ProjectEnv, AlohaEnv):
 
 @EnvConfig.register_subclass("aloha_dyn_cam")
 @dataclass
-class AlohaDynCamEnv(_ProjectEnv, AlohaEnv):
+class AlohaDynCamEnv(_SizedAloha, _ProjectEnv, AlohaEnv):
     task: str | None = "AlohaTransferCube-v0"
 
     @staticmethod
