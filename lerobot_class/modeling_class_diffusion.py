@@ -1,7 +1,7 @@
 """ClassDiffusionPolicy: LeRobot's DiffusionPolicy, reused as is, with its image encoder loaded from CLASS."""
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: generic LeRobot code reads `__init__`'s `config` annotation at
+# runtime (issubclass), so it must be the class itself, not a string.
 import logging
 from typing import Any
 
@@ -38,6 +38,10 @@ class ClassDiffusionPolicy(DiffusionPolicy):
                 config.resize_shape = tuple(spec["resize_shape"])
             if spec["spatial_softmax_num_keypoints"] != config.spatial_softmax_num_keypoints:
                 config.spatial_softmax_num_keypoints = spec["spatial_softmax_num_keypoints"]
+        if kwargs.get("dataset_meta") is not None:
+            from .data import check_video_files
+
+            check_video_files(kwargs["dataset_meta"])  # a truncated video is named before training starts
         super().__init__(config, **kwargs)
         if config.encoder_path and config.image_features:
             self._load_class_encoder(config)
@@ -54,11 +58,23 @@ class ClassDiffusionPolicy(DiffusionPolicy):
             if unexpected or any(
                 not k.startswith(("out.", "resize", "center_crop", "maybe_random_crop")) for k in missing
             ):
+                from .export import weights_architecture
+
                 raise ValueError(
-                    f"{config.encoder_path} does not fit Diffusion Policy's RGB encoder (missing {missing}, "
-                    f"unexpected {unexpected})."
+                    f"{config.encoder_path} does not fit Diffusion Policy's RGB encoder: it is "
+                    f"{weights_architecture(state)}, this config builds {config.vision_backbone} "
+                    f"(use_group_norm={config.use_group_norm}); set --policy.vision_backbone to the encoder's. "
+                    f"Missing keys {missing[:5]}, unexpected keys {unexpected[:5]}."
                 )
         logger.info("Diffusion RGB encoder initialised from the CLASS encoder %s", config.encoder_path)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's loading, with a clear error for a config.json from a newer version."""
+        from .modeling_class_knn import checkpoint_config_errors
+
+        with checkpoint_config_errors(pretrained_name_or_path):
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
 
     def get_optim_params(self) -> list[dict]:
         """Two groups: the pretrained image encoder at `encoder_lr`, everything else at the head's lr."""

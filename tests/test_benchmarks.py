@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -20,15 +21,31 @@ def test_success_benchmark_tiny(tmp_path):
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {r["method"] for r in rows} == {"class_knn", "knn_random", "class_dp"}
-    assert all(0.0 <= float(r["success"]) <= 100.0 for r in rows)
-    assert "| pusht | class_knn |" in (out / "results.md").read_text()
+    # Every row is what lerobot-eval itself wrote for that checkpoint (eval_info.json), not a made-up figure.
+    for r in rows:
+        run_dir = out / "runs" / f"{r['task']}-{r['method']}-s{r['seed']}"
+        (eval_dir,) = [
+            d for d in run_dir.glob("eval_*") if int(d.name.removeprefix("eval_")) == int(r["step"])
+        ]
+        overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+        assert float(r["success"]) == pytest.approx(overall["pc_success"]), r
+        assert float(r["max_reward"]) == pytest.approx(overall["avg_max_reward"]), r
+    # The table's "success max" is the max over checkpoints, averaged over seeds, of those rows.
+    knn = [r for r in rows if r["task"] == "pusht" and r["method"] == "class_knn"]
+    seeds = {r["seed"] for r in knn}
+    best = sum(max(float(r["success"]) for r in knn if r["seed"] == s) for s in seeds) / len(seeds)
+    assert f"| pusht | class_knn | {best:.1f} |" in (out / "results.md").read_text()
     assert (out / "success_vs_step.png").stat().st_size > 0
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "script,expected",
-    [("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]), ("pair_cache.py", ["speed-up", "recall"])],
+    [
+        ("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]),
+        ("pair_cache.py", ["speed-up", "recall"]),
+        ("train_speed.py", ["| bf16+crop+CL |", "vs baseline", "NN is a positive"]),
+    ],
 )
 def test_quick_benchmarks_write_their_table(script, expected, tmp_path):
     out = tmp_path / "table.md"

@@ -35,8 +35,8 @@ def test_plugin_is_discovered_without_flags():
     assert out.stdout.strip().endswith("ClassKnnPolicy")
 
 
-def train(repo_id: str, root: Path, out: Path, *extra: str) -> Path:
-    run([
+def train(repo_id: str, root: Path, out: Path, *extra: str, with_output: bool = False):
+    proc = run([
         str(BIN / "lerobot-train"), "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
         "--policy.device=cpu", "--batch_size=8", "--steps=2", "--save_freq=2", "--num_workers=0",
@@ -45,7 +45,7 @@ def train(repo_id: str, root: Path, out: Path, *extra: str) -> Path:
     ])  # fmt: skip
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").exists()
-    return ckpt
+    return (ckpt, proc) if with_output else ckpt
 
 
 def evaluate(ckpt: Path, out: Path, *env_args: str) -> dict:
@@ -88,8 +88,13 @@ def aloha_ckpt(aloha_dataset, tmp_path_factory):
 @pytest.mark.parametrize("env_type", ["pusht", "pusht_rand_color"])
 def test_train_then_eval_pusht(pusht_ckpt, env_type, tmp_path):
     info = evaluate(pusht_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=10")
-    assert 0.0 <= info["overall"]["pc_success"] <= 100.0
+    overall = info["overall"]
     assert info["per_group"][env_type]["n_episodes"] == 1
+    # Push-T's reward is min(coverage / 0.95, 1) and success is coverage > 0.95: the two must agree.
+    assert overall["pc_success"] == (100.0 if overall["avg_max_reward"] >= 1.0 else 0.0)
+    assert 0.0 <= overall["avg_max_reward"] <= overall["avg_sum_reward"] <= 10 * overall["avg_max_reward"]
+    # 10 steps from a random start with a 2-step policy on random-walk data cannot cover the goal.
+    assert overall["pc_success"] == 0.0 and overall["avg_max_reward"] < 1.0
 
 
 @pytest.mark.slow
@@ -138,10 +143,20 @@ def test_online_pair_mode_trains(pusht_dataset, tmp_path):
     """pair_mode=online: no cache file; each batch's DTW on the fly inside lerobot-train."""
     repo_id, root = pusht_dataset
     out = tmp_path / "train_online"
-    ckpt = train(repo_id, root, out, "--policy.pair_mode=online", "--policy.online_sample_size=64",
-                 "--policy.resize_shape=[32,32]", "--log_freq=1")  # fmt: skip
+    cache_dir = tmp_path / "pair_cache"
+    in_root = sorted((root / "class_pairs").glob("*")) if (root / "class_pairs").exists() else []
+    ckpt, proc = train(repo_id, root, out, "--policy.pair_mode=online", "--policy.online_sample_size=64",
+                       "--policy.resize_shape=[32,32]", "--log_freq=1", f"--policy.pair_cache_dir={cache_dir}",
+                       with_output=True)  # fmt: skip
     cfg = json.loads((ckpt / "config.json").read_text())
-    assert cfg["pair_mode"] == "online"
+    assert cfg["pair_mode"] == "online" and cfg["pair_cache_dir"] == str(cache_dir)
+    # No cache file: neither in the configured cache folder nor in the dataset's own.
+    assert not cache_dir.exists()
+    now = sorted((root / "class_pairs").glob("*")) if (root / "class_pairs").exists() else []
+    assert now == in_root
+    # The positives came from the online statistics, and the contrastive loss was logged.
+    log = proc.stdout + proc.stderr
+    assert "Online pairs: threshold" in log and "from 64 sampled frames" in log
 
 
 @pytest.mark.slow
@@ -156,3 +171,48 @@ def test_train_then_eval_fetch(env_type, tmp_path_factory, tmp_path):
     ckpt = train("local/fetch_tiny", root, tmp_path / "train", "--policy.resize_shape=[48,48]")
     info = evaluate(ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=5")
     assert info["per_group"][env_type]["n_episodes"] == 1
+
+
+def test_record_push_to_hub_keeps_our_card(tmp_path, monkeypatch):
+    """`lerobot-class record --push-to-hub`: the card LeRobot uploads is ours (the Hub calls are faked)."""
+    from lerobot_class import cli
+
+    sent: dict[str, str] = {}
+
+    class FakeHfApi:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def create_repo(self, repo_id, **kwargs):
+            sent["repo_id"] = repo_id
+
+        def upload_folder(self, folder_path, **kwargs):
+            sent["folder README.md"] = (Path(folder_path) / "README.md").read_text()
+
+        def create_branch(self, *args, **kwargs):
+            pass
+
+        def create_tag(self, *args, **kwargs):
+            pass
+
+        def delete_tag(self, *args, **kwargs):
+            pass
+
+    def fake_upload_file(path_or_fileobj, path_in_repo, repo_id, **kwargs):
+        sent[path_in_repo] = Path(path_or_fileobj).read_text()
+
+    monkeypatch.setattr("lerobot.datasets.lerobot_dataset.HfApi", FakeHfApi)
+    monkeypatch.setattr("huggingface_hub.repocard.upload_file", fake_upload_file)
+    monkeypatch.setattr("huggingface_hub.repocard.RepoCard.validate", lambda self, repo_type=None: None)
+    root = tmp_path / "rec"
+    assert cli.main(["record", "--env=pusht", "--driver=random", "--num-episodes=1", "--max-steps=6", "--seed=4",
+                     f"--root={root}", "--repo-id=someone/pusht_class", "--push-to-hub"]) == 0  # fmt: skip
+    assert sent["repo_id"] == "someone/pusht_class"
+    card = sent["README.md"]  # what card.push_to_hub uploads last, replacing the folder's README
+    local = (root / "README.md").read_text()
+    assert card == local == sent["folder README.md"]
+    assert "Recorded with `lerobot-class record --env pusht --seed 4" in card
+    assert "- expert: random-walk driver" in card and "- episodes: 1 recorded, 0 dropped" in card
+    assert "This dataset was created using [LeRobot]" in card  # LeRobot's own template and metadata
+    assert '"total_episodes": 1' in card
+    assert "- CLASS" in card and "- pusht" in card and "license: apache-2.0" in card

@@ -83,15 +83,23 @@ def test_dyn_cam_moves_pixels_not_physics(env, dyn_env):
     np.testing.assert_array_equal(again["pixels"], dyn_obs[0]["pixels"])
 
 
-def test_gym_and_recorder_registration():
+def test_gym_and_recorder_registration(dyn_env):
     fetch.register_fetch_envs()
     fetch.register_fetch_envs()  # idempotent
     assert "lerobot_class/FetchPushImageDynCam-v0" in gym.registry
     made = gym.make("lerobot_class/FetchPushImageDynCam-v0")
     try:
-        assert made.unwrapped is not None and made.get_wrapper_attr("variant") == "dyn_cam"
+        assert made.get_wrapper_attr("variant") == "dyn_cam"
+        assert type(made.unwrapped) is type(dyn_env.unwrapped)  # the same gymnasium-robotics Fetch Push
+        # The registered env is the Dyn-Cam env itself: same seed, same pixels and state, step after step.
         obs, _ = made.reset(seed=0)
-        assert obs["pixels"].shape == (96, 96, 3)
+        ref, _ = dyn_env.reset(seed=0)
+        for t in range(3):
+            np.testing.assert_array_equal(obs["pixels"], ref["pixels"])
+            np.testing.assert_array_equal(obs["agent_pos"], ref["agent_pos"])
+            action = np.array([0.5, -0.5, 0.2, 1.0], dtype=np.float32) * (-1) ** t
+            obs, *_ = made.step(action)
+            ref, *_ = dyn_env.step(action)
     finally:
         made.close()
     from lerobot_class.demos.record import get_task

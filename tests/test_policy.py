@@ -30,8 +30,11 @@ def test_bank_is_one_row_per_frame(trained, pusht_meta):
     assert policy.bank_chunks.shape == (n, policy.config.chunk_size, 2)
     assert bool(policy.bank_built)
     torch.testing.assert_close(policy.bank_keys.norm(dim=1), torch.ones(n))
-    # The bank's first frame's key is exactly what embed() gives for that frame.
-    assert policy.embed(batch).shape == (8, policy.config.key_dim)
+    # Each bank row is exactly what embed() gives for that frame (the batch holds frames 0-3 and 30-33).
+    rows = batch["index"].reshape(-1)
+    assert rows.tolist() == [0, 1, 2, 3, 30, 31, 32, 33]
+    torch.testing.assert_close(policy.embed(batch), policy.bank_keys[rows], rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(policy.bank_keys[0], policy.bank_keys[30])  # distinct frames, distinct keys
     assert policy.bank_chunks.abs().max() <= 1.0 + 1e-5  # min-max normalised actions
 
 
@@ -49,21 +52,39 @@ def test_save_load_round_trip_gives_identical_actions(trained):
     assert len(loaded._action_queue) == loaded.config.n_action_steps - 1
 
 
-def test_checkpoint_without_bank_is_an_error(trained, tmp_path):
-    _, _, _, _, out_dir = trained
+def test_checkpoint_without_bank_loads_but_cannot_act(trained, tmp_path):
+    """Loading always works (export, `lerobot-class bank` need it); acting names `lerobot-class bank`."""
+    _, batch, _, _, out_dir = trained
     bad = tmp_path / "nobank"
     bad.mkdir()
     (bad / "config.json").write_text((out_dir / "config.json").read_text())
     weights = load_file(out_dir / "model.safetensors")
     save_file({k: v for k, v in weights.items() if not k.startswith("bank_")}, bad / "model.safetensors")
-    with pytest.raises(ValueError, match="no kNN bank"):
-        ClassKnnPolicy.from_pretrained(bad)
+    loaded = ClassKnnPolicy.from_pretrained(bad)
+    torch.testing.assert_close(loaded.encoder.state_dict(), {
+        k.removeprefix("encoder."): v for k, v in weights.items() if k.startswith("encoder.")})  # fmt: skip
+    with pytest.raises(
+        ValueError, match=rf"no kNN bank in its weights.*lerobot-class bank --policy.path={bad}"
+    ):
+        loaded.select_action(batch)
+    with pytest.raises(ValueError, match="no kNN bank in its weights"):
+        ClassKnnPolicy.from_pretrained(bad, require_bank=True)
     cfg = json.loads((out_dir / "config.json").read_text())
     cfg["bank_size"] = 0
     (bad / "config.json").write_text(json.dumps(cfg))
-    save_file({k: v for k, v in weights.items() if not k.startswith("bank_")}, bad / "model.safetensors")
-    with pytest.raises(ValueError, match="empty kNN bank"):
-        ClassKnnPolicy.from_pretrained(bad)
+    loaded = ClassKnnPolicy.from_pretrained(bad)
+    assert loaded.bank_keys.shape == (0, loaded.config.key_dim)
+    with pytest.raises(ValueError, match=r"empty kNN bank.*lerobot-class bank"):
+        loaded.predict_action_chunk(batch)
+
+
+def test_online_mode_without_dataset_is_a_clear_error(trained, pusht_meta):
+    """Both pair modes name the missing dataset (online used to raise AttributeError: `_online` unset)."""
+    _, batch, *_ = trained
+    for mode in ("precomputed", "online"):
+        policy = ClassKnnPolicy(tiny_config(pusht_meta, pair_mode=mode))
+        with pytest.raises(RuntimeError, match=rf"not built on a dataset.*pair_mode='{mode}'.*ds_meta="):
+            policy.forward(batch)
 
 
 def test_camera_mismatch_names_both_sets(trained):
