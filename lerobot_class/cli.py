@@ -10,11 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 logger = logging.getLogger("lerobot_class")
@@ -23,6 +19,26 @@ logger = logging.getLogger("lerobot_class")
 def _add_dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset.repo_id", dest="repo_id", required=True)
     p.add_argument("--dataset.root", dest="root", default=None)
+
+
+def dataset_metadata(repo_id: str, root: str | Path | None):
+    """The dataset's LeRobotDatasetMetadata; a `--dataset.root` that holds no dataset is named, not sent to the Hub.
+
+    Given a root without `meta/info.json`, LeRobot falls back to downloading `repo_id` into it, which ends in a
+    Hub traceback (OfflineModeIsEnabled offline). Every subcommand that takes `--dataset.*` reads it through here.
+    """
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    if root is not None:
+        info = Path(root) / "meta" / "info.json"
+        if not info.is_file():
+            absent = "" if Path(root).is_dir() else " (the folder does not exist)"
+            raise SystemExit(
+                f"--dataset.root {root} holds no LeRobotDataset: {info} is missing{absent}. Point "
+                "--dataset.root at the dataset's folder (the one holding meta/info.json, data/ and videos/), "
+                "or omit it to download --dataset.repo_id from the Hub."
+            )
+    return LeRobotDatasetMetadata(repo_id, root=root)
 
 
 def _cmd_record(args: argparse.Namespace) -> int:
@@ -39,6 +55,8 @@ def _cmd_record(args: argparse.Namespace) -> int:
         driver=args.driver,
         max_steps=args.max_steps,
         push_to_hub=args.push_to_hub,
+        image_size=args.image_size,
+        video=not args.no_video,
     )
     print(json.dumps({**report.__dict__, "root": str(report.root)}))
     return 0
@@ -48,7 +66,6 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
     """Build (or check) a dataset's pair cache: in one process, one shard of many, a merge, or via datatrove."""
     import numpy as np
     from lerobot.configs import FeatureType
-    from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     from .configuration_class_knn import ClassKnnConfig
@@ -56,7 +73,7 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
     from .pairs import action_windows, num_positives
     from .pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, write_pairs
 
-    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    meta = dataset_metadata(args.repo_id, args.root)
     cfg = ClassKnnConfig(
         dtw_horizon=args.horizon, pair_quantile=args.quantile, dtw_scale=args.scale, pair_engine=args.engine,
         pair_cache_dir=args.cache_dir,
@@ -115,14 +132,13 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
 
 def _cmd_bank(args: argparse.Namespace) -> int:
     """Rebuild the bank of a class_knn checkpoint, or make a checkpoint from an exported encoder + a dataset."""
-    from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from .bank import bank_dataset
     from .configuration_class_knn import ClassKnnConfig
     from .modeling_class_knn import ClassKnnPolicy
 
-    meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
+    meta = dataset_metadata(args.repo_id, args.root)
     if args.policy_path:
         path = Path(args.policy_path)
         policy = ClassKnnPolicy.from_pretrained(str(path), require_bank=False)
@@ -151,23 +167,23 @@ def _cmd_bank(args: argparse.Namespace) -> int:
     dataset = bank_dataset(args.repo_id, args.root, meta.fps, policy.config.chunk_size)
     policy.refresh_bank(dataset=dataset, preprocessor=pre)
     out = Path(args.output) if args.output else Path(args.policy_path)
-    save_policy_atomically(policy, out)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
+    save_policy_atomically(policy, out, pre, post)
     print(f"bank of {policy.config.bank_size} frames written to {out}")
     return 0
 
 
-def save_policy_atomically(policy, directory: Path) -> None:
-    """Write config + weights into a temp folder beside `directory`, then move each file into place."""
-    directory.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}."))
-    try:
+def save_policy_atomically(policy, directory: Path, *processors) -> None:
+    """Write the policy (and its processors) as a whole new folder, swapped in for `directory` in one step.
+
+    A reader (or a run killed mid-save) sees the old checkpoint or the new one, never a mix of the two; files
+    of the old folder that are not rewritten (e.g. train_config.json) are carried over.
+    """
+    from .atomic import atomic_folder
+
+    with atomic_folder(directory, keep_other_files=True) as tmp:
         policy.save_pretrained(tmp)
-        for f in tmp.iterdir():
-            os.replace(f, directory / f.name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        for processor in processors:
+            processor.save_pretrained(tmp)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -178,40 +194,27 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(cmd: list[str]) -> None:
-    logger.info("$ %s", " ".join(cmd))
-    subprocess.run(cmd, check=True)
-
-
 def _cmd_quickstart(args: argparse.Namespace) -> int:
-    """The main job on a small embedded default: record Push-T, pretrain CLASS, build the bank, roll out."""
-    from .demos.record import record
+    """The main job on a small embedded default: record, pretrain CLASS, build the bank, roll out."""
+    from .quickstart import quickstart
 
-    out = Path(args.output_dir)
-    data = out / "pusht_demos"
-    report = record("pusht", root=data, repo_id="local/pusht_demos", num_episodes=args.episodes, seed=0)
-    logger.info("Recorded %d expert episodes (%d dropped)", report.recorded, report.dropped)
-    train_dir = out / "train"
-    if train_dir.exists():
-        shutil.rmtree(train_dir)
-    py = sys.executable
-    _run([
-        py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn",
-        "--dataset.repo_id=local/pusht_demos", f"--dataset.root={data}", "--policy.push_to_hub=false",
-        f"--policy.pretrained_backbone_weights={args.backbone_weights}", f"--policy.device={args.device}",
-        f"--batch_size={args.batch_size}", f"--steps={args.steps}", f"--save_freq={args.steps}",
-        "--num_workers=0", f"--output_dir={train_dir}", "--policy.pair_quantile=0.015",
-        "--policy.tau_nn=0.01", "--policy.scheduler_warmup_steps=10", "--log_freq=10",
-    ])  # fmt: skip
-    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    _run([
-        py, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", "--env.type=pusht",
-        "--env.observation_height=96", "--env.observation_width=96", f"--eval.n_episodes={args.eval_episodes}",
-        "--eval.batch_size=1", f"--policy.device={args.device}", f"--output_dir={out / 'eval'}",
-    ])  # fmt: skip
-    info = json.loads((out / "eval" / "eval_info.json").read_text())
-    print(json.dumps({"checkpoint": str(checkpoint), **info["overall"]}, indent=2))
+    quickstart(
+        task=args.env, output_dir=args.output_dir, episodes=args.episodes, steps=args.steps,
+        eval_episodes=args.eval_episodes, device=args.device, backbone_weights=args.backbone_weights,
+        baseline=not args.no_baseline,
+    )  # fmt: skip
     return 0
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    """`HxW` (e.g. `120x160`) -> (height, width)."""
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 120x160, got {text!r}") from None
+    if height <= 0 or width <= 0:
+        raise argparse.ArgumentTypeError(f"image size must be positive, got {text!r}")
+    return height, width
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -225,9 +228,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default=None)
     p.add_argument("--repo-id", default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--driver", default="expert", help="expert (default) or random (smoke-test data)")
+    p.add_argument(
+        "--driver",
+        default="expert",
+        help="expert (default), random (smoke-test data), or a task-specific driver (pusht: feedback, "
+        "feedback_dart: the memoryless expert, with DART noise on the executed targets)",
+    )
     p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument(
+        "--no-video",
+        action="store_true",
+        help="store frames as PNG images, not AV1 video (faster CPU training)",
+    )
     p.add_argument("--push-to-hub", action="store_true")
+    p.add_argument(
+        "--image-size",
+        type=_image_size,
+        default=None,
+        metavar="HxW",
+        help="render the camera at this size, e.g. 120x160 (aloha_transfer_cube; default: the task's own)",
+    )
     p.set_defaults(func=_cmd_record)
 
     p = sub.add_parser("pairs", help="build (or --check) the DTW pair cache of a dataset")
@@ -266,21 +286,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser(
-        "quickstart", help="record -> pretrain -> bank -> kNN rollout on a small Push-T default"
+        "quickstart", help="record -> pretrain -> bank -> kNN rollout on a small embedded default"
     )
+    p.add_argument("--env", default="fetch_push", help="fetch_push (default) or pusht")
     p.add_argument("--output-dir", default="outputs/quickstart")
-    p.add_argument("--episodes", type=int, default=12)
-    p.add_argument("--steps", type=int, default=60)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--eval-episodes", type=int, default=2)
+    p.add_argument(
+        "--episodes", type=int, default=None, help="demonstrations to record (default: the preset)"
+    )
+    p.add_argument("--steps", type=int, default=None, help="pretraining steps (default: the preset)")
+    p.add_argument("--eval-episodes", type=int, default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--backbone-weights", default="null", help="torchvision weights name, or null (offline)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the knn_random (untrained encoder) run")
     p.set_defaults(func=_cmd_quickstart)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True)
     args = build_parser().parse_args(argv)
     if args.command == "record":
         from .demos.record import get_task

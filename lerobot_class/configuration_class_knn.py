@@ -71,10 +71,17 @@ class ClassKnnConfig(PreTrainedConfig):
         Datasets without cameras get a small MLP over the state instead (`state_feature_dim` outputs).
         `encoder_path`: start from an exported CLASS encoder (a local folder or a Hub repo id).
     Pretraining: soft InfoNCE with `temperature`, LARS + cosine schedule, EMA of the encoder.
+        `train_bf16`: bf16 autocast of the pretraining forward/backward where bf16 is native (CUDA with bf16,
+        a CPU with AVX512-BF16 / AMX / ARM BF16), fp32 elsewhere; the keypoints, the loss, the bank and
+        acting stay fp32. An active lerobot-train autocast (`use_amp`) takes precedence.
+        `channels_last`: NHWC input to the backbone (off by default: no gain measured on this CPU; for GPUs).
     kNN: `k_nn` neighbours by cosine similarity, softmax(cos / `tau_nn`) weights over their chunks;
         `retrieval_index="faiss"` searches a FAISS IVF index (`retrieval_nprobe` lists) for huge banks.
     Bank: `bank_size` rows (one per training frame); set from the dataset when a policy is built for
         training, read back from config.json when a checkpoint is loaded.
+    Learning signal: at every checkpoint, the last `heldout_fraction` of episodes (at least one) are
+        retrieved against a bank of the others; the kNN chunk error of the trained and of the untrained
+        encoder goes to `heldout_retrieval.json` and the training log (0 disables it).
     """
 
     n_obs_steps: int = 1
@@ -121,6 +128,8 @@ class ClassKnnConfig(PreTrainedConfig):
     use_ema: bool = True
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
+    train_bf16: bool = True
+    channels_last: bool = False
 
     # Retrieval.
     k_nn: int = 64
@@ -131,6 +140,7 @@ class ClassKnnConfig(PreTrainedConfig):
     bank_size: int = 0
     bank_batch_size: int = 64
     bank_num_workers: int = 0
+    heldout_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -148,8 +158,16 @@ class ClassKnnConfig(PreTrainedConfig):
             raise ValueError("k_nn must be >= 1 and tau_nn, temperature > 0.")
         if self.retrieval_index not in ("exact", "faiss"):
             raise ValueError(f"retrieval_index must be 'exact' or 'faiss', got {self.retrieval_index!r}.")
+        if not 0.0 <= self.heldout_fraction < 1.0:
+            raise ValueError(
+                f"heldout_fraction must lie in [0, 1) (0 disables the held-out metric), got "
+                f"{self.heldout_fraction}."
+            )
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"vision_backbone must be a torchvision ResNet, got {self.vision_backbone!r}.")
+        for name in ("train_bf16", "channels_last"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")
 
     def get_optimizer_preset(self) -> LarsConfig:
         return LarsConfig(

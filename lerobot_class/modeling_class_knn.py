@@ -4,28 +4,53 @@ The policy composes the stages and holds no math of its own: pairs (the DTW cach
 batch's frame `index`) -> loss (soft InfoNCE) on the encoder; the EMA encoder -> bank -> retrieval.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: generic LeRobot code reads `__init__`'s `config` annotation at
+# runtime (issubclass), so it must be the class itself, not a string.
+import copy
+import importlib.metadata
 import logging
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
+from draccus.utils import DecodingError
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
 from .configuration_class_knn import ClassKnnConfig
-from .data import DatasetActions, load_dataset_pairs, pair_inputs
-from .encoder import EmaCopy, ObservationEncoder
+from .data import DatasetActions, check_video_files, load_dataset_pairs, pair_inputs
+from .encoder import EmaCopy, ObservationEncoder, training_autocast
+from .heldout import HELDOUT_FILE, heldout_retrieval_error, write_json_atomic
 from .loss import soft_info_nce
 from .pairs.lookup import PairLookup
 from .retrieval import FaissBankIndex, knn_action_chunk
 
 logger = logging.getLogger(__name__)
+
+
+@contextmanager
+def checkpoint_config_errors(path: Any) -> Iterator[None]:
+    """Turn draccus' 'fields X are not valid' on a checkpoint's config.json into what to do about it."""
+    try:
+        yield
+    except DecodingError as err:
+        try:
+            installed = importlib.metadata.version("lerobot_policy_class")
+        except importlib.metadata.PackageNotFoundError:
+            installed = "unknown"
+        raise ValueError(
+            f"Cannot read the config.json of {path}: {err}. It was written by a newer lerobot_policy_class (or "
+            f"lerobot) than the one installed ({installed}), or edited by hand. Upgrade with "
+            "`pip install -U lerobot_policy_class lerobot`, or remove the unknown field(s) from config.json."
+        ) from err
+
 
 BANK_KEYS = ("bank_keys", "bank_chunks", "bank_built")
 
@@ -68,11 +93,21 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self._lookup: PairLookup | None = None
         if dataset_meta is not None:
             self._prepare_pairs(dataset_meta)
+        # Held-out retrieval metric (training only): the encoder's starting weights, the untrained figure
+        # (computed at the first checkpoint) and the latest figures that `forward` reports to the log.
+        self._initial_encoder_state: dict[str, Tensor] | None = None
+        if dataset_meta is not None and config.heldout_fraction > 0:
+            self._initial_encoder_state = {
+                k: v.detach().cpu().clone() for k, v in self.encoder.state_dict().items()
+            }
+        self._heldout_untrained: dict[str, Any] | None = None
+        self._heldout_log: dict[str, float] = {}
         self.reset()
 
     # ----------------------------------------------------------------------------------------- pairs
     def _prepare_pairs(self, meta: Any) -> None:
         """The training dataset's positives: the exact cache, or the online mode's sampled statistics."""
+        check_video_files(meta)  # a truncated video is named now, not by a DataLoader worker mid-training
         if self.config.pair_mode == "online":
             from .pairs.online import OnlinePairs
 
@@ -91,13 +126,15 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     def batch_weights(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, B) soft positive weights of the batch, from the cache via the batch's frame `index`."""
-        if self.config.pair_mode == "online":
-            return self._online.weights(batch[ACTION]).to(batch[ACTION].device)
-        if self._lookup is None or self._frames is None:
+        online = self.config.pair_mode == "online"
+        if self._frames is None or (getattr(self, "_online", None) if online else self._lookup) is None:
             raise RuntimeError(
-                "This policy was not built on a dataset, so it has no pair cache: CLASS pretraining needs "
+                f"This policy was not built on a dataset, so it has no positives (pair_mode={self.config.pair_mode!r}"
+                f": {'no online DTW statistics' if online else 'no pair cache'}): CLASS pretraining needs "
                 "`make_policy(cfg, ds_meta=...)` (as lerobot-train does)."
             )
+        if online:
+            return self._online.weights(batch[ACTION]).to(batch[ACTION].device)
         if "index" not in batch:
             raise KeyError("CLASS pretraining needs the batch's frame 'index' (LeRobotDataset provides it).")
         rows = self._frames.rows(batch["index"].detach().cpu().numpy().reshape(-1))
@@ -109,9 +146,13 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         w = self.batch_weights(batch)
-        z = self.encoder(batch, augment=self.training)
-        loss, stats = soft_info_nce(z, w, self.config.temperature)
-        return loss, {"contrastive_loss": float(loss.detach()), **stats}
+        device = next(self.encoder.parameters()).device
+        with training_autocast(self.config.train_bf16, device):  # bf16 where native (train_bf16)
+            z = self.encoder(batch, augment=self.training)
+        # The loss in fp32, also under lerobot-train's own autocast: logits are cosines / 0.05.
+        with torch.autocast(device.type, enabled=False):
+            loss, stats = soft_info_nce(z.float(), w, self.config.temperature)
+        return loss, {"contrastive_loss": float(loss.detach()), **stats, **self._heldout_log}
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: EMA update; the bank is now stale."""
@@ -125,9 +166,9 @@ class ClassKnnPolicy(PreTrainedPolicy):
         return self.ema if self.ema is not None else self.encoder
 
     @torch.no_grad()
-    def embed(self, batch: dict[str, Tensor]) -> Tensor:
+    def embed(self, batch: dict[str, Tensor], encoder: torch.nn.Module | None = None) -> Tensor:
         """(B, key_dim) L2-normalised query keys of a preprocessed batch (EMA encoder, no augmentation)."""
-        z = self.acting_encoder(batch, augment=False)
+        z = (self.acting_encoder if encoder is None else encoder)(batch, augment=False)
         if self.config.image_features:
             z = F.normalize(z, dim=-1)
         parts = [z]
@@ -175,6 +216,100 @@ class ClassKnnPolicy(PreTrainedPolicy):
             if state_dict is not None:
                 state_dict = {**state_dict, **{k: getattr(self, k) for k in BANK_KEYS}}
         super()._save_pretrained(save_directory, state_dict=state_dict)
+        if self._dataset_meta is not None and self.config.heldout_fraction > 0:
+            self._save_heldout_metric(Path(save_directory))
+
+    # ------------------------------------------------------------------------------ learning signal
+    def _save_heldout_metric(self, save_directory: Path) -> None:
+        """Held-out kNN chunk error of the current bank and of the untrained encoder, beside the weights.
+
+        The bank was just re-encoded from the training dataset (rows in dataset order), so the trained
+        figure costs one similarity search; the untrained one costs one extra encoding pass, once.
+        """
+        frames = self._frames
+        n = self.bank_keys.shape[0]
+        if frames is None or len(frames.index) != n or not np.array_equal(frames.index, np.arange(n)):
+            logger.warning(
+                "Held-out retrieval metric skipped: the bank (%d rows) is not the training dataset's frames "
+                "in dataset order.",
+                n,
+            )
+            return
+        if len(np.unique(frames.episode_index)) < 2:
+            logger.warning(
+                "Held-out retrieval metric skipped: the dataset has a single episode (it needs queries and "
+                "a bank from different episodes). Set --policy.heldout_fraction=0 to silence this."
+            )
+            return
+        cfg = self.config
+
+        def metric(keys: Tensor, chunks: Tensor) -> dict[str, Any]:
+            return heldout_retrieval_error(
+                keys, chunks, frames.episode_index, cfg.k_nn, cfg.tau_nn, cfg.heldout_fraction
+            )
+
+        trained = metric(self.bank_keys, self.bank_chunks)
+        if self._heldout_untrained is None and self._initial_encoder_state is not None:
+            self._heldout_untrained = metric(self._untrained_bank_keys(), self.bank_chunks)
+        untrained = self._heldout_untrained  # None if heldout_fraction was 0 when the policy was built
+        result = {
+            "metric": "normalised action-chunk error of the kNN prediction for held-out episodes' frames, "
+            "retrieved from a bank of the other episodes (chunk_mae: mean |error|, chunk_mse: mean error^2)",
+            "heldout_fraction": cfg.heldout_fraction,
+            "k_nn": cfg.k_nn,
+            "tau_nn": cfg.tau_nn,
+            "ema_step": int(self.ema.step) if self.ema is not None else None,
+            "trained": trained,
+            "untrained": untrained,
+        }
+        write_json_atomic(save_directory / HELDOUT_FILE, result)
+        self._heldout_log = {"heldout_chunk_err": trained["chunk_mae"]}
+        if untrained is not None:
+            self._heldout_log["heldout_chunk_err_untrained"] = untrained["chunk_mae"]
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
+            self._heldout_log = {}
+        logger.info(
+            "Held-out retrieval (%d query frames of episodes %s vs %d bank frames): chunk MAE %.4f trained, "
+            "%s untrained encoder",
+            trained["n_queries"],
+            trained["heldout_episodes"],
+            trained["n_bank"],
+            trained["chunk_mae"],
+            "n/a" if untrained is None else f"{untrained['chunk_mae']:.4f}",
+        )
+
+    @torch.no_grad()
+    def _untrained_bank_keys(self) -> Tensor:
+        """Bank keys of the training dataset under the encoder's starting weights (no RNG consumed)."""
+        if self._initial_encoder_state is None:
+            raise RuntimeError("The untrained encoder's weights were not kept (policy not built to train).")
+        acting = self.acting_encoder.module if self.ema is not None else self.acting_encoder
+        unchanged = all(
+            torch.equal(v.cpu(), self._initial_encoder_state[k]) for k, v in acting.state_dict().items()
+        )
+        if unchanged and not self._bank_stale:
+            return self.bank_keys  # no training happened yet: the bank already is the untrained encoding
+        from .bank import bank_dataset, build_bank
+        from .processor_class_knn import make_class_knn_pre_post_processors
+
+        encoder = copy.deepcopy(self.encoder).requires_grad_(False).eval()
+        for p in encoder.parameters():
+            p.grad = None
+        encoder.load_state_dict(self._initial_encoder_state)
+        meta = self._dataset_meta
+        dataset = bank_dataset(meta.repo_id, meta.root, meta.fps, self.config.chunk_size)
+        preprocessor, _ = make_class_knn_pre_post_processors(self.config, self._dataset_stats)
+        with torch.random.fork_rng(devices=[]):  # the DataLoader draws a seed: keep training's RNG as is
+            keys, _ = build_bank(
+                lambda batch: self.embed(batch, encoder=encoder),
+                dataset,
+                preprocessor,
+                batch_size=self.config.bank_batch_size,
+                num_workers=self.config.bank_num_workers,
+                progress=False,
+            )
+        return keys.to(self.bank_keys.device)
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
@@ -197,24 +332,28 @@ class ClassKnnPolicy(PreTrainedPolicy):
         return model
 
     @classmethod
-    def from_pretrained(cls, pretrained_name_or_path, *, require_bank: bool | None = None, **kwargs):
-        """Load a checkpoint; acting from it (no dataset given) requires a non-empty, built bank."""
-        policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
-        if require_bank is None:
-            require_bank = kwargs.get("dataset_meta") is None
+    def from_pretrained(cls, pretrained_name_or_path, *, require_bank: bool = False, **kwargs):
+        """Load a checkpoint, with or without a bank (acting checks it); `require_bank=True` checks now."""
+        with checkpoint_config_errors(pretrained_name_or_path):
+            policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        policy._source = str(pretrained_name_or_path)
         if require_bank:
-            policy.check_bank(source=str(pretrained_name_or_path))
+            policy.check_bank()
         return policy
 
-    def check_bank(self, source: str = "this policy") -> None:
+    def check_bank(self, source: str | None = None) -> None:
+        """Acting needs a built, non-empty bank: a clear error naming `lerobot-class bank` otherwise."""
+        source = source or getattr(self, "_source", None)
+        rebuild = (
+            f"Build it with `lerobot-class bank --policy.path={source or '<checkpoint>'} "
+            "--dataset.repo_id=<training dataset> [--dataset.root=<its folder>]`."
+        )
+        name = source or "This class_knn policy"
         if self.config.bank_size == 0 or self.bank_keys.shape[0] == 0:
-            raise ValueError(
-                f"{source} has an empty kNN bank (bank_size=0): rebuild it with `lerobot-class bank`."
-            )
+            raise ValueError(f"{name} has an empty kNN bank (bank_size=0), so it cannot act. {rebuild}")
         if not bool(self.bank_built):
             raise ValueError(
-                f"{source} has no kNN bank in its weights (missing or never built). Rebuild it with "
-                f"`lerobot-class bank --policy.path={source} --dataset.repo_id=...`."
+                f"{name} has no kNN bank in its weights (missing or never built), so it cannot act. {rebuild}"
             )
 
     # ---------------------------------------------------------------------------------------- acting

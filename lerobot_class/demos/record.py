@@ -3,8 +3,10 @@
 Features, names and fps match the public `lerobot/pusht` and `lerobot/aloha_sim_transfer_cube_*`
 datasets, so a policy trained on a recording evaluates in LeRobot's stock `pusht` / `aloha` envs.
 Deterministic per seed: episode k of a recording uses the k-th seed tried from `seed` on; an expert
-episode that fails is dropped (and counted), never recorded. Every finished episode survives an
-interruption (the dataset is finalised on the way out) and `record` resumes where it stopped.
+episode that fails is dropped (and counted), never recorded. Each episode is durable (data, video and
+episode metadata closed and fsynced) before it is counted, so a recording killed at any moment (even with
+SIGKILL) keeps every finished episode, and running the same `record` again drops the torn remains of the
+one in flight and resumes.
 """
 
 from __future__ import annotations
@@ -12,16 +14,20 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 import signal
 import tempfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
+
+from ..atomic import clean_abandoned, fsync_dir, fsync_tree, replace_folder, temp_sibling, write_json
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +47,37 @@ class TaskSpec:
     make_env: Callable[[str | None], gym.Env]
     to_frame: Callable[[dict, np.ndarray], dict[str, np.ndarray]]
     expert: Callable[[], Driver]
+    # Further drivers of this task by name (`record --driver NAME`), e.g. another expert.
+    other_drivers: dict[str, Callable[[], Driver]] = field(default_factory=dict)
+    # The video feature the env can render at any (height, width), with `make_env(variant, image_size=)`.
+    sized_image: str | None = None
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """(height, width) of `sized_image` in this spec's features; None for a fixed-size task."""
+        return None if self.sized_image is None else tuple(self.features[self.sized_image]["shape"][:2])
+
+    def with_frames_as_images(self) -> TaskSpec:
+        """Cameras stored as per-frame PNG images in the parquet files instead of AV1 video: larger on disk,
+        but a training step decodes a batch in milliseconds (video decoding was ~45 % of a CPU step)."""
+        features = {
+            k: ({**v, "dtype": "image"} if v.get("dtype") == "video" else v) for k, v in self.features.items()
+        }
+        return replace(self, features=features)
+
+    def with_image_size(self, image_size: tuple[int, int] | None) -> TaskSpec:
+        """This task recorded at `image_size` (height, width): env and dataset features follow; None: as is."""
+        if image_size is None or tuple(image_size) == self.image_size:
+            return self
+        height, width = (int(v) for v in image_size)
+        if self.sized_image is None:
+            raise ValueError(f"Task {self.name!r} records at a fixed image size; drop --image-size for it.")
+        if height <= 0 or width <= 0:
+            raise ValueError(f"image_size must be positive (height, width), got {tuple(image_size)}.")
+        feature = self.features[self.sized_image]
+        shape = (height, width, feature["shape"][2])
+        features = {**self.features, self.sized_image: {**feature, "shape": shape}}
+        return replace(self, features=features, make_env=partial(self.make_env, image_size=(height, width)))
 
 
 class Driver:
@@ -54,6 +91,10 @@ class Driver:
 
     def act(self, env: gym.Env, obs: dict) -> np.ndarray:
         raise NotImplementedError
+
+    def executed(self, action: np.ndarray) -> np.ndarray:
+        """The action sent to the env; a DART driver perturbs it while `act`'s clean action is recorded."""
+        return action
 
 
 class RandomWalkDriver(Driver):
@@ -96,6 +137,36 @@ class PushTExpertDriver(Driver):
         return np.asarray(self.expert.act(), dtype=np.float32)
 
 
+PUSHT_DART_STD = 10.0  # px of executed-target noise for `--driver feedback_dart`
+
+
+class PushTFeedbackDriver(Driver):
+    """The memoryless Push-T expert (`pusht_feedback`); with `dart_std` > 0 px, the executed target is
+    perturbed by Gaussian noise (DART) while the clean target is recorded as the label."""
+
+    def __init__(self, dart_std: float = 0.0):
+        self.dart_std = dart_std
+
+    def reset(self, env: gym.Env, seed: int) -> dict:
+        from .pusht_feedback import PushTFeedbackExpert
+
+        obs = super().reset(env, seed)
+        self.expert = PushTFeedbackExpert()
+        self.rng = np.random.default_rng(seed)
+        return obs
+
+    def act(self, env: gym.Env, obs: dict) -> np.ndarray:
+        from .pusht_feedback import read_pusht_state
+
+        return self.expert.target(*read_pusht_state(env)).astype(np.float32)
+
+    def executed(self, action: np.ndarray) -> np.ndarray:
+        if self.dart_std <= 0:
+            return action
+        noisy = action + self.rng.normal(0.0, self.dart_std, size=action.shape)
+        return np.clip(noisy, 0.0, 512.0).astype(np.float32)
+
+
 def _make_pusht(variant: str | None) -> gym.Env:
     import gym_pusht  # noqa: F401  (registers the env)
 
@@ -132,6 +203,10 @@ PUSHT = TaskSpec(
     make_env=_make_pusht,
     to_frame=_pusht_frame,
     expert=PushTExpertDriver,
+    other_drivers={
+        "feedback": PushTFeedbackDriver,
+        "feedback_dart": partial(PushTFeedbackDriver, dart_std=PUSHT_DART_STD),
+    },
 )
 
 
@@ -151,12 +226,14 @@ class AlohaExpertDriver(Driver):
         return np.asarray(action, dtype=np.float32)
 
 
-def _make_aloha(variant: str | None) -> gym.Env:
+def _make_aloha(variant: str | None, image_size: tuple[int, int] = (480, 640)) -> gym.Env:
     from ..envs.aloha_fast import make_aloha_env
 
-    return _wrap_variant(
-        make_aloha_env("AlohaTransferCube-v0", cameras=("top",)), "aloha_transfer_cube", variant
+    height, width = image_size  # rendered directly at this size; physics identical to the stock env
+    env = make_aloha_env(
+        "AlohaTransferCube-v0", cameras=("top",), observation_height=height, observation_width=width
     )
+    return _wrap_variant(env, "aloha_transfer_cube", variant)
 
 
 def _aloha_frame(obs: dict, action: np.ndarray) -> dict[str, np.ndarray]:
@@ -190,6 +267,7 @@ ALOHA_TRANSFER_CUBE = TaskSpec(
     make_env=_make_aloha,
     to_frame=_aloha_frame,
     expert=AlohaExpertDriver,
+    sized_image="observation.images.top",
 )
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (PUSHT, ALOHA_TRANSFER_CUBE)}
@@ -231,9 +309,24 @@ def _load_optional_tasks() -> None:
 
 
 # ---------------------------------------------------------------------------------------- recording
+# Durability: an episode counts as recorded only once LeRobot has closed its data file, its video and its row
+# of meta/episodes (the dataset is finalised after every episode; the next one is appended by
+# `LeRobotDataset.resume`, into new files). A run killed at any moment leaves its finished episodes intact
+# plus at most a torn tail (files of the in-flight episode), which the next run detects and drops.
+COMMITTED = "meta/class_record_committed.json"  # info.json + stats.json as of the last durable episode
+
+
+class RecordingNotResumableError(RuntimeError):
+    """A recording root whose durable episodes cannot be trusted; the message names the root and the problem."""
+
+
 @dataclass
 class RecordState:
-    """The sidecar that makes a recording resumable and refuses to mix two different recordings."""
+    """The sidecar that makes a recording resumable and refuses to mix two different recordings.
+
+    `next_seed` is the seed of the episode being attempted; it only advances once that episode is durable
+    (or dropped), so a resumed recording tries exactly the seeds an uninterrupted one would.
+    """
 
     task: str
     variant: str | None
@@ -244,23 +337,25 @@ class RecordState:
     recorded: int = 0
     dropped: int = 0
     seeds: list[int] = field(default_factory=list)
+    image_size: list[int] | None = None  # [height, width] of a sized camera; None for fixed-size tasks
+    video: bool = True  # cameras as AV1 video (False: PNG images in the parquet files)
 
     def same_recording(self, other: RecordState) -> bool:
-        keys = ("task", "variant", "driver", "seed", "max_steps")
+        keys = ("task", "variant", "driver", "seed", "max_steps", "image_size", "video")
         return all(getattr(self, k) == getattr(other, k) for k in keys)
-
-
-def _write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
 
 
 def _read_state(root: Path) -> RecordState | None:
     path = root / SIDECAR
-    return RecordState(**json.loads(path.read_text())) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        return RecordState(**json.loads(path.read_text()))
+    except (ValueError, TypeError) as err:
+        raise RecordingNotResumableError(
+            f"{root} cannot be resumed: its recording sidecar {path} is unreadable ({err}). "
+            "Delete the root or choose another --root."
+        ) from err
 
 
 @dataclass
@@ -282,16 +377,35 @@ def record(
     max_steps: int | None = None,
     push_to_hub: bool = False,
     progress: bool = True,
+    image_size: tuple[int, int] | None = None,
+    video: bool = True,
 ) -> RecordReport:
-    """Record (or resume recording) `num_episodes` successful episodes of `task` into `root`."""
+    """Record (or resume recording) `num_episodes` successful episodes of `task` into `root`.
+
+    `video=False` stores the camera frames as PNG images instead of AV1 video (faster to train from on a CPU).
+
+    `image_size` (height, width) renders the task's camera directly at that size (Aloha: e.g. (120, 160)
+    for CPU experiments, same physics); None keeps the task's default. A resume must use the same size.
+
+    Each episode is durable before it is counted, so the same call after a crash or a kill resumes: it keeps
+    every finished episode, drops the torn remains of the one in flight and records it again (same seed).
+    """
     from lerobot.datasets import LeRobotDataset
 
-    spec = get_task(task, variant)
-    if driver not in DRIVERS:
-        raise ValueError(f"Unknown driver {driver!r}; valid: {list(DRIVERS)}.")
+    default_spec = get_task(task, variant)
+    spec = default_spec.with_image_size(image_size)
+    if not video:
+        spec = spec.with_frames_as_images()
+    if driver not in DRIVERS and driver not in spec.other_drivers:
+        raise ValueError(f"Unknown driver {driver!r}; valid: {[*DRIVERS, *spec.other_drivers]}.")
     root = Path(root)
     wanted = RecordState(task, variant, driver, seed, max_steps or spec.max_steps, next_seed=seed)
+    wanted.image_size = None if spec.image_size is None else list(spec.image_size)
+    wanted.video = video
+    clean_abandoned(root)  # the half-built root of a run killed while starting
     state = _read_state(root)
+    if state is not None and state.image_size is None and default_spec.image_size is not None:
+        state.image_size = list(default_spec.image_size)  # a sidecar from before sizes: the default size
     if state is not None and not state.same_recording(wanted):
         raise FileExistsError(
             f"{root} holds a different recording ({asdict(state)}); refusing to mix it with {asdict(wanted)}. "
@@ -302,52 +416,58 @@ def record(
 
     if state is None:
         state = wanted
-        dataset = LeRobotDataset.create(
-            repo_id,
-            fps=spec.fps,
-            features=spec.features,
-            root=root,
-            robot_type=spec.robot_type,
-            use_videos=True,
-        )
-        _write_json_atomic(root / SIDECAR, asdict(state))
+        _start_root(root, repo_id, spec, state)
+    elif recover_recording(root, state) == 0:
+        logger.info("%s holds no durable episode yet: starting it again at seed %d", root, state.next_seed)
+        _start_root(root, repo_id, spec, state)
     else:
         logger.info("Resuming %s: %d episodes recorded, next seed %d", root, state.recorded, state.next_seed)
-        dataset = LeRobotDataset.resume(repo_id, root=root)
+        _snapshot_committed(root)
 
     env = spec.make_env(variant)
-    episode_driver = spec.expert() if driver == "expert" else RandomWalkDriver()
+    drivers = {"expert": spec.expert, "random": RandomWalkDriver, **spec.other_drivers}
+    episode_driver = drivers[driver]()
     bar = tqdm(total=num_episodes, initial=state.recorded, desc=f"Recording {task}", disable=not progress)
     previous = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    dataset = None
     try:
         while state.recorded < num_episodes:
             ep_seed = state.next_seed
             frames, success = _run_episode(env, episode_driver, spec, ep_seed, state.max_steps)
-            state.next_seed += 1
             if success or episode_driver.keeps_failures:
-                _save_episode(dataset, frames, spec.description)
+                dataset = _open_writer(repo_id, root)
+                _commit_episode(dataset, frames, spec.description)
+                dataset = None
+                _snapshot_committed(root)
                 state.recorded += 1
                 state.seeds.append(ep_seed)
+                logger.info("Episode %d recorded (seed %d), durable", state.recorded - 1, ep_seed)
                 bar.update(1)
             else:
                 state.dropped += 1
                 logger.info("Expert failed on seed %d: episode dropped (%d so far)", ep_seed, state.dropped)
-                if state.dropped > max_failures(num_episodes) and state.dropped > 4 * state.recorded:
-                    raise RuntimeError(
-                        f"The {task} expert failed {state.dropped} times ({state.recorded} successes): is "
-                        f"max_steps={state.max_steps} long enough for the task? Finished episodes are kept."
-                    )
-            _write_json_atomic(root / SIDECAR, asdict(state))
+            state.next_seed = ep_seed + 1
+            write_json(root / SIDECAR, asdict(state))
+            if state.dropped > max_failures(num_episodes) and state.dropped > 4 * state.recorded:
+                raise RuntimeError(
+                    f"The {task} expert failed {state.dropped} times ({state.recorded} successes): is "
+                    f"max_steps={state.max_steps} long enough for the task? Finished episodes are kept."
+                )
     finally:
         signal.signal(signal.SIGTERM, previous)
         bar.close()
-        dataset.finalize()
+        if dataset is not None:  # a save that failed (e.g. a full disk): close, then drop its remains
+            dataset.finalize()
+            try:
+                _drop_torn_tail(root, _durable_episodes(root))
+            except Exception as err:  # best effort: the next run drops the tail as well
+                logger.warning("Could not yet drop the failed episode's files in %s: %s", root, err)
         env.close()
     tried = state.recorded + state.dropped
     report = RecordReport(root, state.recorded, state.dropped, state.recorded / max(tried, 1))
-    write_dataset_card(root, repo_id, spec, state, report)
+    card_kwargs = write_dataset_card(root, repo_id, spec, state, report)
     if push_to_hub:
-        LeRobotDataset(repo_id, root=root).push_to_hub()
+        LeRobotDataset(repo_id, root=root).push_to_hub(**card_kwargs)  # our card, not LeRobot's default
     return report
 
 
@@ -367,8 +487,8 @@ def _run_episode(
     frames, success = [], False
     for _ in range(max_steps):
         action = driver.act(env, obs)
-        frames.append(spec.to_frame(obs, action))
-        obs, _, terminated, truncated, info = env.step(action)
+        frames.append(spec.to_frame(obs, action))  # the label is the driver's clean action
+        obs, _, terminated, truncated, info = env.step(driver.executed(action))
         success = bool(info.get("is_success", False))
         if success or terminated or truncated:
             break
@@ -383,27 +503,318 @@ def _save_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> No
         dataset.save_episode()
     except BaseException:
         dataset.clear_episode_buffer()
+        # An episode row LeRobot buffered before the failure must not be written by finalize().
+        getattr(dataset.meta, "_metadata_buffer", []).clear()
         raise
+    finally:
+        restore_normal_scheduling()
 
 
-def write_dataset_card(
-    root: Path, repo_id: str, spec: TaskSpec, state: RecordState, report: RecordReport
-) -> None:
-    """README.md in the dataset root: how the data was generated."""
+def restore_normal_scheduling() -> None:
+    """Undo the real-time priority that the AV1 encoder gives the calling thread when run as root.
+
+    PyAV's SVT-AV1 raises its threads to SCHED_FIFO 99 where it may (root, CAP_SYS_NICE). The thread that
+    encoded keeps it, and every process it starts inherits it: on a 2-core machine two such processes
+    starve everything else, a later lerobot-train included. Back to SCHED_OTHER after each encode.
+    """
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        logger.debug("Resetting the real-time scheduling the video encoder set")
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _commit_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> None:
+    """Save one episode and make it durable: finalize() closes its data file and writes its meta/episodes row
+    (the commit point: that row is written last), then everything it wrote is fsynced."""
+    _save_episode(dataset, frames, task)
+    dataset.finalize()
+    meta, root = dataset.meta, Path(dataset.root)
+    ep = {k: (v[0] if isinstance(v, list) else v) for k, v in (meta.latest_episode or {}).items()}
+    paths = [root / INFO_JSON, root / STATS_JSON, root / TASKS_PARQUET]
+    if ep:
+        paths.append(
+            root / meta.data_path.format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
+        )
+        paths.append(
+            root
+            / EPISODES_PARQUET.format(
+                chunk_index=ep["meta/episodes/chunk_index"], file_index=ep["meta/episodes/file_index"]
+            )
+        )
+        for key in meta.video_keys:
+            paths.append(
+                root
+                / meta.video_path.format(
+                    video_key=key,
+                    chunk_index=ep[f"videos/{key}/chunk_index"],
+                    file_index=ep[f"videos/{key}/file_index"],
+                )
+            )
+    for path in paths:
+        if path.exists():
+            fsync_tree(path)
+            fsync_dir(path.parent)
+
+
+INFO_JSON, STATS_JSON, TASKS_PARQUET = "meta/info.json", "meta/stats.json", "meta/tasks.parquet"
+EPISODES_PARQUET = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+
+
+def _open_writer(repo_id: str, root: Path):
+    """`LeRobotDataset.resume` for appending one episode, in O(1) of the episodes already recorded.
+
+    LeRobot's writer appends after `meta.episodes[-1]` only (new data, video and episodes files), but
+    `resume` reads every earlier episodes file: ~5 ms per episode recorded, on every reopen. So the metadata
+    loads just the last episodes file here; the object is only written through, then finalised and dropped.
+    """
+    import datasets
+    import pyarrow.parquet as pq
+    from datasets.table import InMemoryTable
+    from lerobot.datasets import LeRobotDataset, dataset_metadata
+
+    full = getattr(dataset_metadata, "load_episodes", None)
+
+    def last_file_only(local_dir: Path):
+        files = sorted((Path(local_dir) / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+        episodes = datasets.Dataset(InMemoryTable(pq.read_table(files[-1])))  # no Arrow cache files written
+        return episodes.select_columns([c for c in episodes.column_names if not c.startswith("stats/")])
+
+    if full is None:  # another LeRobot layout: the plain (slower) resume
+        return LeRobotDataset.resume(repo_id, root=root, video_backend="pyav")
+    dataset_metadata.load_episodes = last_file_only
+    try:  # pyav: a writer never decodes, and naming it skips LeRobot's torchcodec probe on every open
+        return LeRobotDataset.resume(repo_id, root=root, video_backend="pyav")
+    finally:
+        dataset_metadata.load_episodes = full
+
+
+def _start_root(root: Path, repo_id: str, spec: TaskSpec, state: RecordState) -> None:
+    """An empty dataset + sidecar, built beside `root` and swapped in whole (a kill leaves no half root)."""
+    from lerobot.datasets import LeRobotDataset
+
+    tmp = temp_sibling(root)
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id,
+            fps=spec.fps,
+            features=spec.features,
+            root=tmp,
+            robot_type=spec.robot_type,
+            use_videos=any(f.get("dtype") == "video" for f in spec.features.values()),
+        )
+        dataset.finalize()
+        write_json(tmp / SIDECAR, asdict(state))
+        replace_folder(tmp, root)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _snapshot_committed(root: Path) -> None:
+    """Keep info.json + stats.json as of the last durable episode: LeRobot rewrites both in place while saving
+    the next one, and a kill then can leave them torn or counting an episode that never became durable."""
+    write_json(
+        root / COMMITTED,
+        {
+            "info": json.loads((root / INFO_JSON).read_text()),
+            "stats": json.loads((root / STATS_JSON).read_text()),
+        },
+    )
+
+
+def _not_resumable(root: Path, what: str) -> RecordingNotResumableError:
+    return RecordingNotResumableError(
+        f"{root} cannot be resumed: {what}. Its intact episodes cannot be told apart from damaged ones; "
+        "delete the root (or choose another --root) and record again."
+    )
+
+
+def _durable_episodes(root: Path) -> list[dict]:
+    """The rows of meta/episodes, in order, from its readable files; a torn last file is a tail (ignored)."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    rows: list[dict] = []
+    torn: Path | None = None
+    for path in files:
+        try:
+            names = [n for n in pq.read_schema(path).names if not n.startswith("stats/")]
+            table = pq.read_table(path, columns=names)
+        except Exception as err:  # no footer (killed while writing), truncated...
+            if torn is None:
+                torn = path
+                logger.debug("Unreadable episodes file %s: %s", path, err)
+                continue
+        if torn is not None:
+            raise _not_resumable(
+                root, f"{torn.relative_to(root)} is unreadable but later episode files exist"
+            )
+        rows.extend(table.to_pylist())
+    for k, row in enumerate(rows):
+        start = rows[k - 1]["dataset_to_index"] if k else 0
+        if row["episode_index"] != k or row["dataset_from_index"] != start:
+            raise _not_resumable(
+                root,
+                f"meta/episodes is not a contiguous run of episodes (row {k}: episode {row['episode_index']}, "
+                f"frames from {row['dataset_from_index']}, expected episode {k} from {start})",
+            )
+    return rows
+
+
+def _episode_files(root: Path, rows: list[dict]) -> tuple[dict[Path, int], dict[Path, float], set[Path]]:
+    """(data file -> frames, video file -> seconds, episodes files) that the durable rows refer to."""
+    info = json.loads((root / INFO_JSON).read_text()) if (root / INFO_JSON).exists() else {}
+    data_tpl = info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+    video_tpl = info.get("video_path", "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+    video_keys = [
+        k[len("videos/") : -len("/chunk_index")]
+        for k in (rows[0] if rows else {})
+        if k.startswith("videos/") and k.endswith("/chunk_index")
+    ]
+    data: dict[Path, int] = {}
+    videos: dict[Path, float] = {}
+    episodes: set[Path] = set()
+    for row in rows:
+        path = root / data_tpl.format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+        data[path] = data.get(path, 0) + row["length"]
+        episodes.add(
+            root
+            / EPISODES_PARQUET.format(
+                chunk_index=row["meta/episodes/chunk_index"], file_index=row["meta/episodes/file_index"]
+            )
+        )
+        for key in video_keys:
+            path = root / video_tpl.format(
+                video_key=key,
+                chunk_index=row[f"videos/{key}/chunk_index"],
+                file_index=row[f"videos/{key}/file_index"],
+            )
+            videos[path] = max(videos.get(path, 0.0), row[f"videos/{key}/to_timestamp"])
+    return data, videos, episodes
+
+
+def _check_episode_files(root: Path, rows: list[dict], fps: float) -> None:
+    """Every durable episode's data and video files exist and hold its frames; else not resumable."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.video_utils import get_video_duration_in_s
+
+    data, videos, _ = _episode_files(root, rows)
+    for path, frames in data.items():
+        try:
+            stored = pq.ParquetFile(path).metadata.num_rows
+        except Exception as err:
+            raise _not_resumable(
+                root, f"the data file {path.relative_to(root)} is missing or unreadable ({err})"
+            ) from err
+        if stored != frames:
+            raise _not_resumable(
+                root, f"{path.relative_to(root)} holds {stored} frames, its episodes {frames}"
+            )
+    for path, seconds in videos.items():
+        try:
+            duration = get_video_duration_in_s(path)
+        except Exception as err:
+            raise _not_resumable(
+                root, f"the video {path.relative_to(root)} is missing or unreadable ({err})"
+            ) from err
+        if duration + 1.5 / fps < seconds:
+            raise _not_resumable(
+                root, f"{path.relative_to(root)} lasts {duration:.2f} s, its episodes {seconds:.2f} s"
+            )
+
+
+def _drop_torn_tail(root: Path, rows: list[dict]) -> list[Path]:
+    """Delete what the durable episodes do not refer to (the in-flight episode's files); returns them."""
+    data, videos, episodes = _episode_files(root, rows)
+    keep = set(data) | set(videos) | episodes
+    torn = [
+        p
+        for pattern in ("data/**/*.parquet", "videos/**/*.mp4", "meta/episodes/**/*.parquet")
+        for p in root.glob(pattern)
+        if p not in keep
+    ]
+    if any(p.is_file() for p in (root / "images").rglob("*")):  # frames staged for a video (LeRobot
+        torn.append(root / "images")  # leaves the empty folders behind after every episode)
+    torn += [p for p in root.iterdir() if p.is_dir() and p.name.startswith("tmp")]  # LeRobot's encoding dirs
+    for path in torn:
+        logger.warning("Dropping %s: left by an episode that never became durable", path.relative_to(root))
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    if torn:
+        fsync_dir(root)
+    return torn
+
+
+def recover_recording(root: str | Path, state: RecordState) -> int:
+    """Make `root` hold exactly its durable episodes and bring `state` in line; returns their number.
+
+    The dataset's own metadata is the truth: the episodes listed by readable meta/episodes files whose data
+    and videos are complete. Files of an episode that never became durable are deleted, info.json / stats.json
+    restored to the last durable episode, and an episode that became durable just before the kill (while the
+    sidecar still lagged) is counted. Raises RecordingNotResumableError, naming the root and the problem, when
+    the durable part itself is damaged or does not match the sidecar.
+    """
+    root = Path(root)
+    rows = _durable_episodes(root)
+    n = len(rows)
+    if n not in (state.recorded, state.recorded + 1):
+        raise _not_resumable(
+            root,
+            f"its sidecar counts {state.recorded} recorded episodes but the dataset's durable metadata "
+            f"(meta/episodes) lists {n} (a recording killed before lerobot_class made each episode durable?)",
+        )
+    if n == 0:
+        return 0
+    try:
+        info = json.loads((root / INFO_JSON).read_text())
+        json.loads((root / STATS_JSON).read_text())
+    except (OSError, ValueError):
+        info = None
+    if (
+        info is None
+        or info.get("total_episodes") != n
+        or info.get("total_frames") != rows[-1]["dataset_to_index"]
+    ):
+        try:
+            snapshot = json.loads((root / COMMITTED).read_text())
+        except (OSError, ValueError):
+            snapshot = {}
+        snap_info = snapshot.get("info", {})
+        if (
+            snap_info.get("total_episodes") != n
+            or snap_info.get("total_frames") != rows[-1]["dataset_to_index"]
+        ):
+            raise _not_resumable(
+                root, f"meta/info.json does not describe its {n} durable episodes, and no snapshot does"
+            )
+        logger.warning("Restoring %s and %s to the last durable episode", INFO_JSON, STATS_JSON)
+        write_json(root / INFO_JSON, snap_info, indent=4)
+        write_json(root / STATS_JSON, snapshot["stats"], indent=4)
+        info = snap_info
+    _check_episode_files(root, rows, float(info.get("fps", 1)))
+    _drop_torn_tail(root, rows)
+    if n == state.recorded + 1:  # durable just before the kill; its seed is the one being attempted
+        state.seeds.append(state.next_seed)
+        state.recorded, state.next_seed = n, state.next_seed + 1
+    write_json(root / SIDECAR, asdict(state))
+    return n
+
+
+def dataset_card_kwargs(repo_id: str, spec: TaskSpec, state: RecordState, report: RecordReport) -> dict:
+    """Our description and tags, as keyword arguments of LeRobot's `create_lerobot_dataset_card`.
+
+    `LeRobotDataset.push_to_hub(**these)` rebuilds the Hub card from them, so a push keeps our text.
+    """
     expert = (
         "random-walk driver (smoke-test data, not demonstrations)"
         if state.driver == "random"
         else (f"lerobot_class scripted {spec.name} expert")
     )
-    text = f"""---
-license: apache-2.0
-task_categories: [robotics]
-tags: [LeRobot, CLASS, {spec.name}{", " + state.variant if state.variant else ""}]
----
-# {repo_id}
-
-Recorded with `lerobot-class record --env {spec.name}{" --variant " + state.variant if state.variant else ""} \
---seed {state.seed} --num-episodes {state.recorded}` (lerobot_policy_class).
+    variant_flag = " --variant " + state.variant if state.variant else ""
+    description = f"""Recorded with `lerobot-class record --env {spec.name}{variant_flag} --seed {state.seed} \
+--num-episodes {state.recorded}` (lerobot_policy_class), for CLASS (Contrastive Learning via Action Sequence \
+Supervision).
 
 - task: {spec.description}
 - expert: {expert}
@@ -413,4 +824,26 @@ Recorded with `lerobot-class record --env {spec.name}{" --variant " + state.vari
 - expert success rate: {report.success_rate:.1%}
 - fps {spec.fps}, at most {state.max_steps} steps per episode; features: {sorted(spec.features)}
 """
-    (root / "README.md").write_text(text)
+    tags = ["CLASS", spec.name, *([state.variant] if state.variant else [])]
+    return {"tags": tags, "license": "apache-2.0", "dataset_description": description}
+
+
+def write_dataset_card(
+    root: Path, repo_id: str, spec: TaskSpec, state: RecordState, report: RecordReport
+) -> dict:
+    """README.md in the dataset root, built by LeRobot's own card function; returns its keyword arguments.
+
+    Built exactly as `LeRobotDataset.push_to_hub` builds the card it uploads (same template, same
+    `meta/info.json`), so the local README and the pushed one are the same text.
+    """
+    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.datasets.utils import create_lerobot_dataset_card
+
+    kwargs = dataset_card_kwargs(repo_id, spec, state, report)
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    card = create_lerobot_dataset_card(dataset_info=meta.info, repo_id=repo_id, **kwargs)
+    fd, tmp = tempfile.mkstemp(dir=root, prefix=".README.md.", suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(str(card))
+    os.replace(tmp, root / "README.md")
+    return kwargs

@@ -1,0 +1,144 @@
+"""The main job on a small embedded default: record demonstrations, pretrain CLASS, build the bank, roll out.
+
+Every stage runs through the real entry points (`record`, `lerobot-train`, `lerobot-eval`). The default task
+is the one where a CLASS kNN policy succeeds within minutes of CPU (see the README's imitability table:
+Push-T demonstrations from our scripted experts are not imitable by retrieval, even with perfect state keys).
+Beside CLASS, the same kNN over the untrained encoder (`knn_random`: one step at learning rate 0) shows
+what the pretraining bought.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Sizes of one quickstart task, chosen to finish in minutes on 2 CPU cores."""
+
+    episodes: int
+    steps: int
+    batch_size: int
+    eval_episodes: int
+    env_args: tuple[str, ...]
+    policy_args: tuple[str, ...] = ()
+    record_kwargs: dict = field(default_factory=dict)
+
+
+PRESETS: dict[str, Preset] = {
+    # 100 FetchPush demos are ~2.5k frames (the expert succeeds in ~25 steps); 64x64 bf16 keeps a step ~0.2 s,
+    # PNG frames keep data loading out of it. Keys are the image features alone: with the gripper state in the
+    # key, retrieval follows the gripper and ignores the block and goal (25 % vs 15 % success measured here).
+    "fetch_push": Preset(
+        episodes=100, steps=1200, batch_size=64, eval_episodes=20, env_args=("--env.type=fetch_push",),
+        policy_args=("--policy.resize_shape=[64,64]", "--policy.k_nn=16", "--policy.n_action_steps=4",
+                     "--policy.pair_quantile=0.025", "--policy.use_state_in_keys=false"),
+        record_kwargs={"video": False},
+    ),
+    "pusht": Preset(
+        episodes=12, steps=60, batch_size=32, eval_episodes=2,
+        env_args=("--env.type=pusht", "--env.observation_height=96", "--env.observation_width=96"),
+        policy_args=("--policy.pair_quantile=0.015",),
+    ),
+}  # fmt: skip
+
+
+def _run(cmd: list[str]) -> None:
+    logger.info("$ %s", " ".join(cmd))
+    subprocess.run(cmd, check=True)
+
+
+def train_and_eval(
+    name: str,
+    data: Path,
+    repo_id: str,
+    out: Path,
+    preset: Preset,
+    steps: int,
+    eval_episodes: int,
+    device: str,
+    backbone_weights: str,
+    extra: tuple[str, ...] = (),
+) -> dict:
+    """lerobot-train one class_knn run into `out/name`, then lerobot-eval its last checkpoint."""
+    train_dir, eval_dir = out / name, out / f"{name}_eval"
+    for d in (train_dir, eval_dir):
+        if d.exists():
+            shutil.rmtree(d)
+    py = sys.executable
+    _run([
+        py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={data}", "--policy.push_to_hub=false",
+        f"--policy.pretrained_backbone_weights={backbone_weights}", f"--policy.device={device}",
+        f"--batch_size={preset.batch_size}", f"--steps={steps}", f"--save_freq={steps}", "--num_workers=0",
+        f"--output_dir={train_dir}", "--policy.scheduler_warmup_steps=50", f"--log_freq={max(1, steps // 10)}",
+        *preset.policy_args, *extra,
+    ])  # fmt: skip
+    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    _run([
+        py, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", *preset.env_args,
+        f"--eval.n_episodes={eval_episodes}", "--eval.batch_size=1", f"--policy.device={device}",
+        f"--output_dir={eval_dir}",
+    ])  # fmt: skip
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    heldout = checkpoint / "heldout_retrieval.json"
+    return {
+        "checkpoint": str(checkpoint),
+        "success_rate": overall["pc_success"],
+        "n_episodes": overall["n_episodes"],
+        "videos": overall.get("video_paths", [])[:3],
+        "heldout_retrieval": json.loads(heldout.read_text()) if heldout.exists() else None,
+    }
+
+
+def quickstart(
+    task: str = "fetch_push",
+    output_dir: str | Path = "outputs/quickstart",
+    episodes: int | None = None,
+    steps: int | None = None,
+    eval_episodes: int | None = None,
+    device: str = "cpu",
+    backbone_weights: str = "null",
+    baseline: bool = True,
+) -> dict:
+    """Record -> pretrain -> bank -> rollout; returns (and prints) CLASS's and knn_random's success rates."""
+    # Headless rendering for MuJoCo (Fetch, Aloha), here and in the lerobot-train / lerobot-eval it starts.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from .demos.record import record
+
+    if task not in PRESETS:
+        raise ValueError(f"No quickstart preset for {task!r}; choose one of {sorted(PRESETS)}.")
+    preset = PRESETS[task]
+    out = Path(output_dir)
+    data, repo_id = out / f"{task}_demos", f"local/{task}_demos"
+    report = record(task, root=data, repo_id=repo_id, num_episodes=episodes or preset.episodes, seed=0,
+                    **preset.record_kwargs)  # fmt: skip
+    logger.info("Recorded %d expert episodes (%d dropped) into %s", report.recorded, report.dropped, data)
+    n_eval = eval_episodes or preset.eval_episodes
+    common = dict(data=data, repo_id=repo_id, out=out, preset=preset, eval_episodes=n_eval, device=device,
+                  backbone_weights=backbone_weights)  # fmt: skip
+    result = {"task": task, "class_knn": train_and_eval("class_knn", steps=steps or preset.steps, **common)}
+    if baseline:  # the same kNN over the untrained encoder: one step at learning rate 0
+        result["knn_random"] = train_and_eval(
+            "knn_random", steps=1, extra=("--policy.optimizer_lr=0", "--policy.heldout_fraction=0"), **common
+        )
+    summary = {
+        "task": task,
+        "class_knn_success_%": result["class_knn"]["success_rate"],
+        "knn_random_success_%": result.get("knn_random", {}).get("success_rate"),
+        "eval_episodes": n_eval,
+        "videos": result["class_knn"]["videos"],
+        "checkpoint": result["class_knn"]["checkpoint"],
+    }
+    print(json.dumps(summary, indent=2))
+    (out / "quickstart_result.json").write_text(json.dumps(result, indent=2))
+    return result
