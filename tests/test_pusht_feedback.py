@@ -12,8 +12,10 @@ gym_pusht = pytest.importorskip("gym_pusht")
 from lerobot_class.demos.pusht_feedback import (  # noqa: E402
     AGENT_RADIUS,
     CENTROID,
+    LEAD,
     OUTLINE,
     RHO2,
+    WALK_SPEED,
     PushTFeedbackExpert,
     pose_error,
     read_pusht_state,
@@ -41,7 +43,10 @@ def test_expert_solves_seeds(seed: int) -> None:
     success, targets = _rollout(seed)
     assert success, f"the feedback expert failed seed {seed} within 300 steps"
     jumps = np.linalg.norm(np.diff(np.array(targets), axis=0), axis=1)
-    assert jumps.max() < 60.0, "targets should move continuously, not teleport"
+    # A target leads the agent by at most LEAD * WALK_SPEED, so even a switch of direction moves it by at
+    # most twice that; most steps move it by about the agent's speed.
+    assert jumps.max() <= 2 * LEAD * WALK_SPEED + 1.0, "targets should follow the agent, not teleport"
+    assert np.median(jumps) < 25.0
 
 
 def test_target_depends_on_the_state_only() -> None:
