@@ -24,10 +24,11 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
+from .atomic import write_json
 from .configuration_class_knn import ClassKnnConfig
 from .data import DatasetActions, check_video_files, load_dataset_pairs, pair_inputs
 from .encoder import EmaCopy, ObservationEncoder, training_autocast
-from .heldout import HELDOUT_FILE, heldout_retrieval_error, write_json_atomic
+from .heldout import HELDOUT_FILE, heldout_retrieval_error
 from .loss import soft_info_nce
 from .pairs.lookup import PairLookup
 from .retrieval import FaissBankIndex, knn_action_chunk
@@ -262,7 +263,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
             "trained": trained,
             "untrained": untrained,
         }
-        write_json_atomic(save_directory / HELDOUT_FILE, result)
+        write_json(save_directory / HELDOUT_FILE, result)
         self._heldout_log = {"heldout_chunk_err": trained["chunk_mae"]}
         if untrained is not None:
             self._heldout_log["heldout_chunk_err_untrained"] = untrained["chunk_mae"]
