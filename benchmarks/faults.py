@@ -150,8 +150,8 @@ def make_checkpoint(out: Path, data_root: Path, repo_id: str, seed: int) -> None
 
     from lerobot_class import ClassKnnConfig
     from lerobot_class.bank import bank_dataset
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
-    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
 
     torch.manual_seed(seed)
     meta = LeRobotDatasetMetadata(repo_id, root=data_root)
@@ -412,7 +412,7 @@ class ExportScenario(Scenario):
             if files.keys() == ref.keys() and all(
                 files[f] == ref[f] for f in ref if f.endswith(".safetensors")
             ):
-                from lerobot_class.export import load_encoder
+                from lerobot_class.encoder_io import load_encoder
 
                 load_encoder(out)
                 return name
@@ -464,7 +464,7 @@ class BankScenario(Scenario):
         """(config bank_size, keys, chunks) as a loader sees them; raises if config and weights disagree."""
         from lerobot.policies.factory import make_pre_post_processors
 
-        from lerobot_class.modeling_class_knn import ClassKnnPolicy
+        from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
         policy = ClassKnnPolicy.from_pretrained(str(ckpt), require_bank=True)
         make_pre_post_processors(policy.config, pretrained_path=str(ckpt))

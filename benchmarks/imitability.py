@@ -161,9 +161,10 @@ class FetchPushTask(StateTask):
     def __init__(self):
         import gymnasium as gym
 
-        from lerobot_class.envs.fetch import TASK_ID, FetchPushExpert, _import_robotics
+        from lerobot_class.demos.fetch_expert import FetchPushExpert
+        from lerobot_class.envs.fetch import TASK_ID, import_robotics
 
-        _import_robotics()
+        import_robotics()
         self.env = gym.make(TASK_ID, max_episode_steps=self.max_steps)
         self.expert = FetchPushExpert()
 

@@ -54,7 +54,7 @@ def timed(fn, repeats: int, device: str) -> float:
 
 def class_knn_policy(bank_size: int, device: str, index: str):
     from lerobot_class import ClassKnnConfig
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
     inputs, outputs = features()
     cfg = ClassKnnConfig(

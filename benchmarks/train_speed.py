@@ -166,8 +166,8 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     from lerobot_class import ClassKnnConfig
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
-    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
 
     bf16, channels_last, batched = VARIANTS[variant]
     features = dataset_to_policy_features(meta.features)
@@ -197,7 +197,7 @@ class StepParts:
     """Wall time spent inside the step in the pair lookup, the loss forward and the EMA update."""
 
     def __init__(self, policy) -> None:
-        import lerobot_class.modeling_class_knn as modeling
+        import lerobot_class.policies.class_knn.modeling_class_knn as modeling
 
         self.seconds = 0.0
         self.policy, self.modeling = policy, modeling

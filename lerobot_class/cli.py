@@ -68,10 +68,10 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
     from lerobot.configs import FeatureType
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from .configuration_class_knn import ClassKnnConfig
     from .data import pair_cache_path, pair_inputs
     from .pairs import action_windows, num_positives
     from .pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, write_pairs
+    from .policies.class_knn.configuration_class_knn import ClassKnnConfig
 
     meta = dataset_metadata(args.repo_id, args.root)
     cfg = ClassKnnConfig(
@@ -135,8 +135,8 @@ def _cmd_bank(args: argparse.Namespace) -> int:
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from .bank import bank_dataset
-    from .configuration_class_knn import ClassKnnConfig
-    from .modeling_class_knn import ClassKnnPolicy
+    from .policies.class_knn.configuration_class_knn import ClassKnnConfig
+    from .policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
     meta = dataset_metadata(args.repo_id, args.root)
     if args.policy_path:
@@ -152,9 +152,10 @@ def _cmd_bank(args: argparse.Namespace) -> int:
     elif args.encoder_path:
         if args.output is None:
             raise SystemExit("--output is required with --encoder-path (where to write the new checkpoint).")
-        from .export import encoder_config_fields
+        from .encoder_io import read_encoder
 
-        fields = encoder_config_fields(args.encoder_path)
+        _, spec, _ = read_encoder(args.encoder_path)
+        fields = spec.config_fields()
         cfg = ClassKnnConfig(
             encoder_path=args.encoder_path, device=args.device or "cpu", push_to_hub=False, **fields
         )

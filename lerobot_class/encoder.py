@@ -11,6 +11,7 @@ import copy
 import functools
 import logging
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -20,7 +21,8 @@ from lerobot.policies.utils import get_output_shape
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
-from .configuration_class_knn import ClassKnnConfig
+if TYPE_CHECKING:  # the stage modules take a config, they do not depend on the policy package
+    from .policies.class_knn.configuration_class_knn import ClassKnnConfig
 
 logger = logging.getLogger(__name__)
 

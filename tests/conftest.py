@@ -60,7 +60,7 @@ def preprocessed_batch(repo_id, root, policy, n=8):
     import torch
     from lerobot.datasets import LeRobotDataset
 
-    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+    from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
 
     ds = LeRobotDataset(repo_id, root=root)
     # Consecutive frames of two episodes: neighbours in time are DTW positives, so the batch has some.
@@ -73,7 +73,7 @@ def preprocessed_batch(repo_id, root, policy, n=8):
 @pytest.fixture(scope="session")
 def trained(pusht_dataset, pusht_meta, tmp_path_factory):
     """(policy after one pretraining step, its batch, loss, logged stats, saved checkpoint folder)."""
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
     repo_id, root = pusht_dataset
     policy = ClassKnnPolicy(tiny_config(pusht_meta), dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta)
@@ -84,7 +84,7 @@ def trained(pusht_dataset, pusht_meta, tmp_path_factory):
     policy.update()
     out_dir = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
     policy.save_pretrained(out_dir)  # rebuilds the stale bank first
-    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+    from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
 
     for processor in make_class_knn_pre_post_processors(policy.config, pusht_meta.stats):
         processor.save_pretrained(out_dir)  # as lerobot-train's checkpoints hold them

@@ -17,7 +17,7 @@ from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 
 from lerobot_class import cli
 from lerobot_class.data import read_dataset_actions
-from lerobot_class.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
 BIN = Path(sys.executable).parent
 
@@ -56,7 +56,7 @@ def test_truncated_video_training_names_the_file(truncated_video):
     from lerobot.policies.factory import make_policy
     from test_contract import dp_config
 
-    from lerobot_class.modeling_class_diffusion import ClassDiffusionPolicy
+    from lerobot_class.policies.class_diffusion.modeling_class_diffusion import ClassDiffusionPolicy
 
     repo_id, root, video = truncated_video
     before = tree_digest(root)
@@ -152,7 +152,7 @@ def test_diffusion_checkpoint_config_with_unknown_field(tmp_path):
     from lerobot.policies.factory import get_policy_class
     from test_contract import dp_config
 
-    from lerobot_class.modeling_class_diffusion import ClassDiffusionPolicy
+    from lerobot_class.policies.class_diffusion.modeling_class_diffusion import ClassDiffusionPolicy
 
     ClassDiffusionPolicy(dp_config()).save_pretrained(tmp_path)
     cfg = json.loads((tmp_path / "config.json").read_text())
@@ -193,7 +193,7 @@ def test_encoder_weights_of_another_architecture_names_both(encoder_folder, push
     from safetensors.torch import save_file
 
     from lerobot_class.encoder import ObservationEncoder
-    from lerobot_class.export import weights_architecture
+    from lerobot_class.encoder_io import weights_architecture
 
     folder = tmp_path / "enc"
     shutil.copytree(encoder_folder, folder)

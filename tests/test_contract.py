@@ -21,12 +21,14 @@ from lerobot.configs import FeatureType, PolicyFeature, PreTrainedConfig
 from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-from lerobot_class.configuration_class_diffusion import ClassDiffusionConfig
-from lerobot_class.configuration_class_knn import ClassKnnConfig
-from lerobot_class.modeling_class_diffusion import ClassDiffusionPolicy
-from lerobot_class.modeling_class_knn import ClassKnnPolicy
-from lerobot_class.processor_class_diffusion import make_class_diffusion_pre_post_processors
-from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+from lerobot_class.policies.class_diffusion.configuration_class_diffusion import ClassDiffusionConfig
+from lerobot_class.policies.class_diffusion.modeling_class_diffusion import ClassDiffusionPolicy
+from lerobot_class.policies.class_diffusion.processor_class_diffusion import (
+    make_class_diffusion_pre_post_processors,
+)
+from lerobot_class.policies.class_knn.configuration_class_knn import ClassKnnConfig
+from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
 
 TESTS = Path(__file__).resolve().parent
 CAMERAS = ("observation.images.top", "observation.images.wrist")
@@ -275,8 +277,8 @@ import numpy as np, torch
 sys.path.insert(0, {tests!r})
 from lerobot.utils.random_utils import set_seed
 from test_contract import dp_config, knn_config, observation
-from lerobot_class.modeling_class_diffusion import ClassDiffusionPolicy
-from lerobot_class.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.policies.class_diffusion.modeling_class_diffusion import ClassDiffusionPolicy
+from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 set_seed(int(sys.argv[1]))
 knn = ClassKnnPolicy(knn_config()).eval()
 dp = ClassDiffusionPolicy(dp_config()).eval()

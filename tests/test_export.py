@@ -8,8 +8,9 @@ import pytest
 import torch
 from conftest import tiny_config
 
-from lerobot_class.export import export_encoder, load_encoder, push_encoder
-from lerobot_class.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.encoder_io import load_encoder
+from lerobot_class.export import export_encoder, push_encoder
+from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from lerobot_class.encoder import (
     bf16_autocast_support,
     random_crop_offsets,
 )
-from lerobot_class.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
 
 def literal_crops(x: torch.Tensor, offsets: torch.Tensor, crop_hw: tuple[int, int]) -> torch.Tensor:

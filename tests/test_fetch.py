@@ -7,11 +7,11 @@ import os
 import numpy as np
 import pytest
 
-pytest.importorskip("gymnasium_robotics")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
 
+from lerobot_class.demos.fetch_expert import FEATURES, FetchPushExpert, fetch_frame  # noqa: E402
 from lerobot_class.envs import fetch  # noqa: E402
 
 
@@ -31,7 +31,7 @@ def dyn_env():
 
 def _rollout(env: gym.Env, seed: int, actions: list[np.ndarray] | None = None, steps: int = 50):
     """Run the expert (or replay `actions`); return (observations, actions, success)."""
-    expert = fetch.FetchPushExpert()
+    expert = FetchPushExpert()
     obs, _ = env.reset(seed=seed)
     expert.reset(env)
     observations, taken, success = [obs], [], False
@@ -53,7 +53,7 @@ def test_expert_succeeds(env):
 
 def test_observations_match_features(env):
     obs, _ = env.reset(seed=0)
-    features = fetch.FEATURES
+    features = FEATURES
     assert set(obs) == {"pixels", "agent_pos"}
     assert obs["pixels"].dtype == np.uint8
     assert obs["pixels"].shape == tuple(features["observation.image"]["shape"])
@@ -63,7 +63,7 @@ def test_observations_match_features(env):
     assert env.action_space.shape == tuple(features["action"]["shape"])
     obs, *_ = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs)
-    frame = fetch._fetch_frame(obs, np.zeros(4, dtype=np.float32))
+    frame = fetch_frame(obs, np.zeros(4, dtype=np.float32))
     for key, spec in features.items():
         assert frame[key].shape == tuple(spec["shape"]), key
 
@@ -106,4 +106,4 @@ def test_gym_and_recorder_registration(dyn_env):
 
     spec = get_task("fetch_push", "dyn_cam")
     assert spec.max_steps == fetch.MAX_STEPS
-    assert spec.features == fetch.FEATURES
+    assert spec.features == FEATURES

@@ -29,7 +29,7 @@ def golden():
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
     mk = _maker()
     ckpt = GOLDEN / "checkpoint"

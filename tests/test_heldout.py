@@ -107,7 +107,7 @@ def dataset_episode_index(repo_id, root) -> np.ndarray:
 
 def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_meta, tmp_path):
     """The untrained figure is that of a twin policy with the same initial weights that never trained."""
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
     repo_id, root = pusht_dataset
     # Keys from the image alone and smooth weights: any change of the encoder moves the figure.
@@ -150,7 +150,7 @@ def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_met
 
 
 def test_disabled_with_fraction_zero(pusht_meta, tmp_path):
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
     policy = ClassKnnPolicy(tiny_config(pusht_meta, heldout_fraction=0.0), dataset_meta=pusht_meta)
     policy.save_pretrained(tmp_path / "ckpt")

@@ -11,7 +11,7 @@ from conftest import preprocessed_batch, tiny_config
 from lerobot.datasets import LeRobotDataset
 from safetensors.torch import load_file, save_file
 
-from lerobot_class.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
 
 def test_forward_is_a_contrastive_step(trained, pusht_meta):

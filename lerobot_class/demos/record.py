@@ -28,6 +28,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..atomic import clean_abandoned, fsync_dir, fsync_tree, replace_folder, temp_sibling, write_json
+from ..envs.fetch import FPS as FETCH_FPS
+from ..envs.fetch import MAX_STEPS as FETCH_MAX_STEPS
+from .fetch_expert import FEATURES as FETCH_FEATURES
+from .fetch_expert import FetchPushExpert, fetch_frame
 
 logger = logging.getLogger(__name__)
 
@@ -270,15 +274,46 @@ ALOHA_TRANSFER_CUBE = TaskSpec(
     sized_image="observation.images.top",
 )
 
-TASKS: dict[str, TaskSpec] = {t.name: t for t in (PUSHT, ALOHA_TRANSFER_CUBE)}
-VARIANTS: dict[str, tuple[str, ...]] = {"pusht": ("rand_color",), "aloha_transfer_cube": ("dyn_cam",)}
+
+# ------------------------------------------------------------------------------------------- Fetch
+class FetchPushExpertDriver(Driver):
+    """The recorder's driver around `FetchPushExpert` (reads the simulator state, not the pixels)."""
+
+    def reset(self, env: gym.Env, seed: int) -> dict:
+        obs = super().reset(env, seed)
+        self.expert = FetchPushExpert()
+        self.expert.reset(env)
+        return obs
+
+    def act(self, env: gym.Env, obs: dict) -> np.ndarray:
+        return self.expert.act(env)
+
+
+def _make_fetch(variant: str | None) -> gym.Env:
+    from ..envs.fetch import make_fetch_env  # noqa: PLC0415 (gymnasium-robotics loads only when used)
+
+    return make_fetch_env(variant=variant)
+
+
+FETCH_PUSH = TaskSpec(
+    name="fetch_push",
+    fps=FETCH_FPS,
+    max_steps=FETCH_MAX_STEPS,
+    robot_type="fetch",
+    description="Push the block to the red goal on the table.",
+    features=FETCH_FEATURES,
+    make_env=_make_fetch,
+    to_frame=fetch_frame,
+    expert=FetchPushExpertDriver,
+)
+
+TASKS: dict[str, TaskSpec] = {t.name: t for t in (PUSHT, ALOHA_TRANSFER_CUBE, FETCH_PUSH)}
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "pusht": ("rand_color",),
+    "aloha_transfer_cube": ("dyn_cam",),
+    "fetch_push": ("dyn_cam",),
+}
 DRIVERS = ("expert", "random")
-
-
-def register_task(spec: TaskSpec, variants: tuple[str, ...] = ()) -> None:
-    """Add a task (e.g. the gymnasium-robotics one, registered from its own module)."""
-    TASKS[spec.name] = spec
-    VARIANTS[spec.name] = variants
 
 
 def _wrap_variant(env: gym.Env, task: str, variant: str | None) -> gym.Env:
@@ -291,7 +326,6 @@ def _wrap_variant(env: gym.Env, task: str, variant: str | None) -> gym.Env:
 
 def get_task(name: str, variant: str | None = None) -> TaskSpec:
     """The task spec; unknown task or variant names raise an error listing the valid ones."""
-    _load_optional_tasks()
     if name not in TASKS:
         raise ValueError(f"Unknown task {name!r}; valid tasks: {sorted(TASKS)}.")
     if variant is not None and variant not in VARIANTS.get(name, ()):
@@ -299,13 +333,6 @@ def get_task(name: str, variant: str | None = None) -> TaskSpec:
             f"Unknown variant {variant!r} for {name}; valid variants: {list(VARIANTS.get(name, ()))}."
         )
     return TASKS[name]
-
-
-def _load_optional_tasks() -> None:
-    try:  # the gymnasium-robotics task registers itself if its package is installed
-        from ..envs import fetch  # noqa: F401
-    except ImportError:
-        pass
 
 
 # ---------------------------------------------------------------------------------------- recording

@@ -46,8 +46,9 @@ _GYM_IDS = {
 }
 
 
-def _import_robotics() -> None:
-    import gymnasium_robotics
+def import_robotics() -> None:
+    """Register gymnasium-robotics' envs (FetchPush-v4) with gymnasium; called before making one."""
+    import gymnasium_robotics  # noqa: PLC0415 (heavy: imported only when a Fetch env is made)
 
     gym.register_envs(gymnasium_robotics)
 
@@ -109,15 +110,11 @@ class DynamicCamera:
         dist, azimuth, elevation = _look_at_params(self.offset)
         return {"lookat": tuple(self.target), "distance": dist, "azimuth": azimuth, "elevation": elevation}
 
-    @property
-    def position(self) -> np.ndarray:
-        return self.target + self.offset
-
 
 class FetchImageEnv(gym.Wrapper):
     """Fetch env with `{"pixels", "agent_pos"}` observations; `variant="dyn_cam"` moves the camera.
 
-    The underlying goal-env observation stays available as `self.last_raw_obs` (the expert reads it).
+    Experts read the simulator state from `env.unwrapped` (see `lerobot_class.demos.fetch_expert`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
@@ -144,7 +141,6 @@ class FetchImageEnv(gym.Wrapper):
             }
         )
         self.action_space = env.action_space
-        self.last_raw_obs: dict[str, np.ndarray] | None = None
 
     @property
     def render_mode(self) -> str:
@@ -163,7 +159,6 @@ class FetchImageEnv(gym.Wrapper):
         return self._renderer.render().copy()
 
     def _observation(self, raw_obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        self.last_raw_obs = raw_obs
         state = raw_obs["observation"]
         agent_pos = np.concatenate([state[0:3], state[9:11]]).astype(np.float32)
         return {"pixels": self.render(), "agent_pos": agent_pos}
@@ -196,107 +191,11 @@ def make_fetch_env(
     max_episode_steps: int = MAX_STEPS,
 ) -> FetchImageEnv:
     """The Fetch task as a LeRobot-style image env (optionally reset once with `seed`)."""
-    _import_robotics()
+    import_robotics()
     env = FetchImageEnv(gym.make(task, max_episode_steps=max_episode_steps), variant, image_size)
     if seed is not None:
         env.reset(seed=seed)
     return env
-
-
-# ------------------------------------------------------------------------------------------- expert
-class FetchPushExpert:
-    """Scripted push from the simulator state (not pixels): get behind the block, lower, push to goal.
-
-    Phases: (1) rise straight up to a hover height clear of the block, (2) fly over to the point behind
-    the block on the goal->block line, (3) descend, (4) push along the block->goal line at limited speed,
-    re-centring on that line each step; it goes back to (1) if the block slips off the pushing line.
-    Deterministic given the state.
-    """
-
-    def __init__(
-        self,
-        gain: float = 12.0,
-        behind: float = 0.06,
-        contact: float = 0.035,
-        hover: float = 0.08,
-        push_speed: float = 0.6,
-    ):
-        self.gain = gain
-        self.behind = behind  # where to descend, behind the block centre (m)
-        self.contact = contact  # block half-size + finger half-width (m)
-        self.hover = hover
-        self.push_speed = push_speed
-
-    def reset(self, env: gym.Env) -> None:
-        self.phase = "lift"
-
-    @staticmethod
-    def _state(env: gym.Env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        raw = env.unwrapped
-        state = raw._get_obs()["observation"]
-        return state[0:3].copy(), state[3:6].copy(), np.asarray(raw.goal, dtype=np.float64).copy()
-
-    def _toward(self, grip: np.ndarray, target: np.ndarray, limit: float = 1.0) -> np.ndarray:
-        delta = np.clip(self.gain * (target - grip), -limit, limit)
-        return np.concatenate([delta, [-1.0]]).astype(np.float32)
-
-    def act(self, env: gym.Env) -> np.ndarray:
-        grip, obj, goal = self._state(env)
-        to_goal = goal[:2] - obj[:2]
-        dist = float(np.linalg.norm(to_goal))
-        if dist < 1e-6:
-            return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
-        d = to_goal / dist
-        rel = grip[:2] - obj[:2]
-        along = float(rel.dot(d))  # negative: the gripper is behind the block
-        lateral = float(rel[0] * d[1] - rel[1] * d[0])
-        low_z, high_z = obj[2], obj[2] + self.hover
-        behind = np.array([*(obj[:2] - d * self.behind), low_z])
-
-        if self.phase == "push" and (along > -0.015 or abs(lateral) > 0.025):
-            self.phase = "lift"
-        if self.phase == "lift":
-            if grip[2] > high_z - 0.015:
-                self.phase = "over"
-            else:
-                return self._toward(grip, np.array([grip[0], grip[1], high_z]))
-        if self.phase == "over":
-            if np.linalg.norm(grip[:2] - behind[:2]) < 0.012:
-                self.phase = "descend"
-            else:
-                return self._toward(grip, np.array([behind[0], behind[1], high_z]))
-        if self.phase == "descend":
-            if grip[2] < low_z + 0.01:
-                self.phase = "push"
-            else:
-                return self._toward(grip, behind)
-        advance = min(0.03, dist)
-        target = np.array([*(obj[:2] - d * (self.contact - advance)), low_z])
-        return self._toward(grip, target, self.push_speed)
-
-
-# ------------------------------------------------------------------------------------------- LeRobot
-def _fetch_frame(obs: dict, action: np.ndarray) -> dict[str, np.ndarray]:
-    return {
-        "observation.image": obs["pixels"],
-        "observation.state": np.asarray(obs["agent_pos"], dtype=np.float32),
-        "action": np.asarray(action, dtype=np.float32),
-    }
-
-
-FEATURES: dict[str, dict] = {
-    "observation.image": {
-        "dtype": "video",
-        "shape": (IMAGE_SIZE, IMAGE_SIZE, 3),
-        "names": ["height", "width", "channel"],
-    },
-    "observation.state": {
-        "dtype": "float32",
-        "shape": (len(STATE_NAMES),),
-        "names": {"motors": STATE_NAMES},
-    },
-    "action": {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": {"motors": ACTION_NAMES}},
-}
 
 
 def register_fetch_envs() -> None:
@@ -310,38 +209,3 @@ def register_fetch_envs() -> None:
                 disable_env_checker=True,
                 order_enforce=False,
             )
-
-
-def _register_recorder_task() -> None:
-    from ..demos.record import Driver, TaskSpec, register_task
-
-    class FetchPushExpertDriver(Driver):
-        """The recorder's driver around `FetchPushExpert`."""
-
-        def reset(self, env: gym.Env, seed: int) -> dict:
-            obs = super().reset(env, seed)
-            self.expert = FetchPushExpert()
-            self.expert.reset(env)
-            return obs
-
-        def act(self, env: gym.Env, obs: dict) -> np.ndarray:
-            return self.expert.act(env)
-
-    register_task(
-        TaskSpec(
-            name="fetch_push",
-            fps=FPS,
-            max_steps=MAX_STEPS,
-            robot_type="fetch",
-            description="Push the block to the red goal on the table.",
-            features=FEATURES,
-            make_env=lambda variant: make_fetch_env(variant=variant),
-            to_frame=_fetch_frame,
-            expert=FetchPushExpertDriver,
-        ),
-        variants=("dyn_cam",),
-    )
-
-
-_import_robotics()  # ImportError here tells the recorder that gymnasium-robotics is not installed
-_register_recorder_task()

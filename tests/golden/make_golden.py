@@ -105,9 +105,9 @@ def main() -> None:
 
     from lerobot_class.bank import bank_dataset
     from lerobot_class.data import pair_inputs
-    from lerobot_class.modeling_class_knn import ClassKnnPolicy
     from lerobot_class.pairs import find_positive_pairs
-    from lerobot_class.processor_class_knn import make_class_knn_pre_post_processors
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+    from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
 
     torch.manual_seed(0)
     data_root, ckpt = GOLDEN / "dataset", GOLDEN / "checkpoint"

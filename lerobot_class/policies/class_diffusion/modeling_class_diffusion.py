@@ -7,6 +7,10 @@ from typing import Any
 
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
+from ...data import check_video_files
+from ...encoder_io import read_encoder, weights_architecture
+from ...hub import class_model_card, policy_card_loading
+from ..class_knn.modeling_class_knn import checkpoint_config_errors
 from .configuration_class_diffusion import ClassDiffusionConfig
 
 logger = logging.getLogger(__name__)
@@ -28,19 +32,13 @@ class ClassDiffusionPolicy(DiffusionPolicy):
 
     def __init__(self, config: ClassDiffusionConfig, **kwargs: Any):
         if config.encoder_path and config.image_features:
-            from .export import encoder_state
-
-            _, meta = encoder_state(config.encoder_path)
-            spec = meta["spec"]
-            if config.crop_shape is None and spec["crop_shape"]:
-                config.crop_shape = tuple(spec["crop_shape"])
-            if config.resize_shape is None and spec["resize_shape"]:
-                config.resize_shape = tuple(spec["resize_shape"])
-            if spec["spatial_softmax_num_keypoints"] != config.spatial_softmax_num_keypoints:
-                config.spatial_softmax_num_keypoints = spec["spatial_softmax_num_keypoints"]
+            _, spec, _ = read_encoder(config.encoder_path)
+            if config.crop_shape is None and spec.crop_shape:
+                config.crop_shape = spec.crop_shape
+            if config.resize_shape is None and spec.resize_shape:
+                config.resize_shape = spec.resize_shape
+            config.spatial_softmax_num_keypoints = spec.spatial_softmax_num_keypoints
         if kwargs.get("dataset_meta") is not None:
-            from .data import check_video_files
-
             check_video_files(kwargs["dataset_meta"])  # a truncated video is named before training starts
         super().__init__(config, **kwargs)
         if config.encoder_path and config.image_features:
@@ -48,9 +46,8 @@ class ClassDiffusionPolicy(DiffusionPolicy):
 
     def _load_class_encoder(self, config: ClassDiffusionConfig) -> None:
         """Copy the CLASS `rgb.backbone` / `rgb.pool` weights into every Diffusion RGB encoder."""
-        from .export import encoder_state
-
-        state, _ = encoder_state(config.encoder_path, expected=_encoder_expectations(config))
+        state, spec, _ = read_encoder(config.encoder_path)
+        spec.check_inputs(_encoder_expectations(config), config.encoder_path)
         rgb = {k.removeprefix("rgb."): v for k, v in state.items() if k.startswith("rgb.")}
         encoders = self.diffusion.rgb_encoder
         for encoder in encoders if hasattr(encoders, "__iter__") else [encoders]:
@@ -58,8 +55,6 @@ class ClassDiffusionPolicy(DiffusionPolicy):
             if unexpected or any(
                 not k.startswith(("out.", "resize", "center_crop", "maybe_random_crop")) for k in missing
             ):
-                from .export import weights_architecture
-
                 raise ValueError(
                     f"{config.encoder_path} does not fit Diffusion Policy's RGB encoder: it is "
                     f"{weights_architecture(state)}, this config builds {config.vision_backbone} "
@@ -71,8 +66,6 @@ class ClassDiffusionPolicy(DiffusionPolicy):
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         """LeRobot's loading, with a clear error for a config.json from a newer version."""
-        from .modeling_class_knn import checkpoint_config_errors
-
         with checkpoint_config_errors(pretrained_name_or_path):
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
 
@@ -90,8 +83,6 @@ class ClassDiffusionPolicy(DiffusionPolicy):
         return groups
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
-        from .hub import class_model_card, policy_card_loading
-
         steps = getattr(cfg, "steps", None)
         return class_model_card(
             model_type, self.config, dataset_repo_id, steps, policy_card_loading(model_type), tags

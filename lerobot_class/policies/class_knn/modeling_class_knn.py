@@ -24,14 +24,15 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from safetensors.torch import load_file
 from torch import Tensor
 
-from .atomic import write_json
+from ...atomic import write_json
+from ...data import DatasetActions, check_video_files, load_dataset_pairs, pair_inputs
+from ...encoder import EmaCopy, ObservationEncoder, training_autocast
+from ...encoder_io import load_encoder_weights
+from ...heldout import HELDOUT_FILE, heldout_retrieval_error
+from ...loss import soft_info_nce
+from ...pairs.lookup import PairLookup
+from ...retrieval import FaissBankIndex, knn_action_chunk
 from .configuration_class_knn import ClassKnnConfig
-from .data import DatasetActions, check_video_files, load_dataset_pairs, pair_inputs
-from .encoder import EmaCopy, ObservationEncoder, training_autocast
-from .heldout import HELDOUT_FILE, heldout_retrieval_error
-from .loss import soft_info_nce
-from .pairs.lookup import PairLookup
-from .retrieval import FaissBankIndex, knn_action_chunk
 
 logger = logging.getLogger(__name__)
 
@@ -72,8 +73,6 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.config = config
         self.encoder = ObservationEncoder(config)
         if config.encoder_path:
-            from .export import load_encoder_weights
-
             load_encoder_weights(self.encoder, config.encoder_path, config)
         self.ema = EmaCopy(self.encoder, config.ema_power, config.ema_max_decay) if config.use_ema else None
 
@@ -110,7 +109,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
         """The training dataset's positives: the exact cache, or the online mode's sampled statistics."""
         check_video_files(meta)  # a truncated video is named now, not by a DataLoader worker mid-training
         if self.config.pair_mode == "online":
-            from .pairs.online import OnlinePairs
+            from ...pairs.online import OnlinePairs
 
             self._frames, actions, scale = pair_inputs(self.config, meta, self._dataset_stats)
             self._online = OnlinePairs.from_sample(
@@ -179,7 +178,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     def refresh_bank(self, dataset=None, preprocessor=None, progress: bool = True) -> None:
         """Re-encode every frame of the training dataset (or `dataset`) into the bank."""
-        from .bank import bank_dataset, build_bank
+        from ...bank import bank_dataset, build_bank
         from .processor_class_knn import make_class_knn_pre_post_processors
 
         if dataset is None:
@@ -291,7 +290,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
         )
         if unchanged and not self._bank_stale:
             return self.bank_keys  # no training happened yet: the bank already is the untrained encoding
-        from .bank import bank_dataset, build_bank
+        from ...bank import bank_dataset, build_bank
         from .processor_class_knn import make_class_knn_pre_post_processors
 
         encoder = copy.deepcopy(self.encoder).requires_grad_(False).eval()
@@ -394,7 +393,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
         """The card lerobot-train pushes: pip line, citation, CLASS settings; built offline."""
-        from .hub import class_model_card, policy_card_loading
+        from ...hub import class_model_card, policy_card_loading
 
         steps = getattr(cfg, "steps", None)
         return class_model_card(
