@@ -12,7 +12,7 @@ and checks the result against a reference made by an uninterrupted run in the sa
 - train   the cache build inside `lerobot-train` (class_knn): the same checks on the cache it writes.
 - export  `lerobot-class export` (half the trials over an older export): the destination is absent, the old
           export or the new one, whole; never a half folder.
-- shard   one shard of `pairs --num-shards 2`: `--merge` either succeeds with the reference pairs or refuses
+- shard   one shard of `pairs --num_shards=2`: `--merge=true` either succeeds with the reference pairs or refuses
           naming the missing shard; running the shard again completes and the merge equals the reference.
 - bank    `lerobot-class bank` in place: the checkpoint stays loadable with the old bank or the new one
           (config and weights of the same one), never a mix; the re-run writes the new one.
@@ -197,9 +197,9 @@ class RecordScenario(Scenario):
 
     def setup(self) -> None:
         if self.quick:
-            self.args = ["--env", "pusht", "--driver", "random", "--max-steps", "50", "--num-episodes", "4"]
+            self.args = ["--task=pusht", "--driver=random", "--max_steps=50", "--dataset.num_episodes=4"]
         else:  # the measurement
-            self.args = ["--env", "pusht", "--num-episodes", "8"]
+            self.args = ["--task=pusht", "--dataset.num_episodes=8"]
         ref = self.work / "reference"
         shutil.rmtree(ref, ignore_errors=True)
         r = must(run(self.cmd(ref)), "reference recording")
@@ -210,7 +210,7 @@ class RecordScenario(Scenario):
         return float(rng.uniform(8, 20)) if not self.quick else super().delay(rng)
 
     def cmd(self, root: Path) -> list[str]:
-        return [*CLI, "record", *self.args, "--root", str(root), "--repo-id", "local/faults_record"]
+        return [*CLI, "record", *self.args, f"--dataset.root={root}", "--dataset.repo_id=local/faults_record"]
 
     @staticmethod
     def episodes(root: Path) -> tuple[list[np.ndarray], list[int]]:
@@ -278,7 +278,7 @@ class PairsScenario(Scenario):
 
     def cmd(self) -> list[str]:
         return [*CLI, "pairs", "--dataset.repo_id=local/faults_pairs", f"--dataset.root={self.root}",
-                "--engine", "numba"]  # fmt: skip
+                "--policy.pair_engine=numba"]  # fmt: skip
 
     def clear(self) -> None:
         shutil.rmtree(self.root / "class_pairs", ignore_errors=True)
@@ -361,10 +361,10 @@ class ShardScenario(PairsScenario):
             raise RuntimeError("the merged shards differ from the single build")
 
     def shard_cmd(self, index: int) -> list[str]:
-        return [*self.cmd(), "--num-shards", "2", "--shard-index", str(index)]
+        return [*self.cmd(), "--num_shards=2", f"--shard_index={index}"]
 
     def merge_cmd(self) -> list[str]:
-        return [*self.cmd(), "--num-shards", "2", "--merge"]
+        return [*self.cmd(), "--num_shards=2", "--merge=true"]
 
     def trial(self, k: int, delay: float) -> tuple[bool, bool, int, str]:
         self.cache.unlink(missing_ok=True)
@@ -402,7 +402,7 @@ class ExportScenario(Scenario):
         self.old_files, self.new_files = folder_digest(self.old), folder_digest(self.new)
 
     def cmd(self, ckpt: Path, out: Path) -> list[str]:
-        return [*CLI, "export", f"--policy.path={ckpt}", "--output", str(out)]
+        return [*CLI, "export", f"--policy.path={ckpt}", f"--output_dir={out}"]
 
     def state_of(self, out: Path) -> str:
         if not out.exists():

@@ -1,34 +1,204 @@
-"""`lerobot-class <command>`: the project's one console script.
+"""`lerobot-class <command>`: the project's one console script, with LeRobot's flag conventions.
 
 Commands: `record` (scripted demonstrations), `pairs` (build/check the DTW pair cache ahead of training),
 `bank` (rebuild a checkpoint's kNN bank on any dataset), `export` (a standalone CLASS encoder), and
-`quickstart` (record -> lerobot-train -> lerobot-eval on a small Push-T default).
+`quickstart` (record -> lerobot-train -> lerobot-eval on a small embedded default).
+
+Every command takes dotted flags parsed by draccus from a dataclass config, as LeRobot's own scripts do
+(`--dataset.repo_id`, `--dataset.root`, `--policy.path`, `--output_dir`, ...), with one spelling per concept:
+the pair settings are spelt as on `lerobot-train` (`--policy.pair_quantile`, ...). `lerobot-class <command>
+--help` lists every field with its doc.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+
+import draccus
+from draccus.utils import DecodingError, ParsingError
+
+from .policies.class_knn.configuration_class_knn import ClassKnnConfig
 
 logger = logging.getLogger("lerobot_class")
 
-
-def _add_dataset_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--dataset.repo_id", dest="repo_id", required=True)
-    p.add_argument("--dataset.root", dest="root", default=None)
+RECORD_EPISODES = {"pusht": 206, "aloha_transfer_cube": 100}  # the paper's sizes; other tasks: 50
 
 
-def dataset_metadata(repo_id: str, root: str | Path | None):
+# ------------------------------------------------------------------------------------------- configs
+@dataclass
+class DatasetArgs:
+    # Dataset repo id, `<user>/<name>` (or `local/<name>` for one that lives only on disk).
+    repo_id: str | None = None
+    # Folder holding the dataset (meta/info.json, data/, videos/). Default: LeRobot's cache for that repo id
+    # (record: data/<repo_id with / as __>).
+    root: str | None = None
+
+
+@dataclass
+class RecordDatasetArgs(DatasetArgs):
+    # Demonstrations to record (record: 206 for pusht, 100 for aloha_transfer_cube, 50 otherwise; quickstart:
+    # the preset's).
+    num_episodes: int | None = None
+
+
+@dataclass
+class RecordConfig:
+    """Record scripted demonstrations of a task into a LeRobotDataset (v3), resumable after a kill."""
+
+    dataset: RecordDatasetArgs = field(default_factory=RecordDatasetArgs)
+    # Task: pusht, aloha_transfer_cube or fetch_push.
+    task: str = "pusht"
+    # Heterogeneous variant of the task: rand_color (pusht) or dyn_cam (aloha_transfer_cube, fetch_push).
+    variant: str | None = None
+    # expert, random (smoke-test data), or a task's other driver (pusht: feedback, feedback_dart).
+    driver: str = "expert"
+    # Episode k uses the k-th seed tried from this one on (failed expert episodes are dropped).
+    seed: int = 0
+    # Steps per episode (default: the task's own limit).
+    max_steps: int | None = None
+    # Store cameras as AV1 video; false: per-frame PNG images (larger, but a CPU training step decodes in ms).
+    video: bool = True
+    # Render the camera at (height, width), e.g. [120,160] (aloha_transfer_cube; default: the task's size).
+    image_size: tuple[int, int] | None = None
+    # Push the finished dataset (with its card) to the Hub as dataset.repo_id.
+    push_to_hub: bool = False
+
+    def __post_init__(self) -> None:
+        if self.image_size is not None and min(self.image_size) <= 0:
+            raise ValueError(
+                f"--image_size must be [height,width] of positive ints, got {list(self.image_size)}."
+            )
+
+
+@dataclass
+class PairSettings:
+    # Length of the future action window compared by DTW.
+    dtw_horizon: int = ClassKnnConfig.dtw_horizon
+    # Global quantile K: the floor(K * P) closest of all P frame pairs are positives.
+    pair_quantile: float = ClassKnnConfig.pair_quantile
+    # Per-action-dimension factor applied before DTW, e.g. [1,1,1,0.5,0.5,0.5,0.5,0.5,0.5,1].
+    dtw_scale: list[float] | None = None
+    # precomputed (the exact cache) or approximate (ANN candidates, exact DTW on them; for 100k+ frames).
+    pair_mode: str = ClassKnnConfig.pair_mode
+    # Exact DTW engine: auto, numba, torch or aeon.
+    pair_engine: str = ClassKnnConfig.pair_engine
+    # Where the cache lives (default: <dataset root>/class_pairs).
+    pair_cache_dir: str | None = None
+
+
+@dataclass
+class PairsConfig:
+    """Build (or check) a dataset's DTW pair cache: in one process, one shard of many, a merge, or via datatrove."""
+
+    dataset: DatasetArgs = field(default_factory=DatasetArgs)
+    # The pair settings, spelt as on lerobot-train (--policy.pair_quantile, ...).
+    policy: PairSettings = field(default_factory=PairSettings)
+    # Split the anchor rows into this many shards.
+    num_shards: int = 1
+    # Build only this shard (one process or GPU each); merge them with --merge=true.
+    shard_index: int = 0
+    # Merge the finished shards into the cache.
+    merge: bool = False
+    # Run all shards through datatrove: local or slurm.
+    launcher: str | None = None
+    # Local datatrove workers.
+    workers: int = 2
+    # Slurm partition.
+    partition: str | None = None
+    # Only report whether a valid cache exists (exit code 0 if so, 1 if not).
+    check: bool = False
+
+
+@dataclass
+class BankPolicyArgs:
+    # A class_knn checkpoint (its bank is rebuilt on the dataset).
+    path: str | None = None
+    # Or: an exported CLASS encoder (folder or Hub id) to make a new checkpoint from.
+    encoder_path: str | None = None
+    # Device of the encoding pass (default: the checkpoint's, or cpu).
+    device: str | None = None
+
+
+@dataclass
+class BankConfig:
+    """Rebuild a class_knn checkpoint's kNN bank on a dataset, or make a checkpoint from an exported encoder."""
+
+    dataset: DatasetArgs = field(default_factory=DatasetArgs)
+    policy: BankPolicyArgs = field(default_factory=BankPolicyArgs)
+    # Write the checkpoint here (default: in place, atomically).
+    output_dir: str | None = None
+
+
+@dataclass
+class PolicyPath:
+    # A class_knn checkpoint (a lerobot-train pretrained_model folder).
+    path: str | None = None
+
+
+@dataclass
+class ExportConfig:
+    """Export a class_knn checkpoint's acting encoder as a standalone folder (optionally push it to the Hub)."""
+
+    policy: PolicyPath = field(default_factory=PolicyPath)
+    # Where to write the encoder folder (replaced whole, atomically).
+    output_dir: str | None = None
+    # Upload the exported folder to the Hub as repo_id.
+    push_to_hub: bool = False
+    # Hub repo id of the encoder.
+    repo_id: str | None = None
+
+
+@dataclass
+class QuickstartPolicyArgs:
+    # Device of pretraining, bank and rollouts.
+    device: str = "cpu"
+    # torchvision weights of the backbone (e.g. ResNet18_Weights.IMAGENET1K_V1); null: random init (offline).
+    pretrained_backbone_weights: str | None = None
+
+
+@dataclass
+class EvalArgs:
+    # Evaluation episodes (default: the preset's).
+    n_episodes: int | None = None
+
+
+@dataclass
+class QuickstartConfig:
+    """The main job on a small embedded default: record, pretrain CLASS, build the bank, roll out."""
+
+    # Task preset: fetch_push or pusht.
+    task: str = "fetch_push"
+    # Everything the run writes (dataset, checkpoints, eval videos).
+    output_dir: str = "outputs/quickstart"
+    dataset: RecordDatasetArgs = field(default_factory=RecordDatasetArgs)
+    policy: QuickstartPolicyArgs = field(default_factory=QuickstartPolicyArgs)
+    eval: EvalArgs = field(default_factory=EvalArgs)
+    # Pretraining steps (default: the preset's).
+    steps: int | None = None
+    # Also run knn_random (the same kNN on the untrained encoder) for comparison.
+    baseline: bool = True
+
+
+# ------------------------------------------------------------------------------------------- helpers
+def _require(value: object, flag: str, why: str) -> None:
+    if value is None:
+        raise SystemExit(f"{flag} is required: {why}.")
+
+
+def dataset_metadata(repo_id: str | None, root: str | Path | None):
     """The dataset's LeRobotDatasetMetadata; a `--dataset.root` that holds no dataset is named, not sent to the Hub.
 
     Given a root without `meta/info.json`, LeRobot falls back to downloading `repo_id` into it, which ends in a
     Hub traceback (OfflineModeIsEnabled offline). Every subcommand that takes `--dataset.*` reads it through here.
     """
-    from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.datasets import LeRobotDatasetMetadata  # noqa: PLC0415 (heavy; only commands that read data)
 
+    _require(repo_id, "--dataset.repo_id", "the dataset to read (with --dataset.root for a local copy)")
     if root is not None:
         info = Path(root) / "meta" / "info.json"
         if not info.is_file():
@@ -41,49 +211,72 @@ def dataset_metadata(repo_id: str, root: str | Path | None):
     return LeRobotDatasetMetadata(repo_id, root=root)
 
 
-def _cmd_record(args: argparse.Namespace) -> int:
-    from .demos.record import record
+def save_policy_atomically(policy, directory: Path, *processors) -> None:
+    """Write the policy (and its processors) as a whole new folder, swapped in for `directory` in one step.
 
-    root = args.root or str(Path("data") / args.repo_id.replace("/", "__"))
+    A reader (or a run killed mid-save) sees the old checkpoint or the new one, never a mix of the two; files
+    of the old folder that are not rewritten (e.g. train_config.json) are carried over.
+    """
+    from .atomic import atomic_folder  # noqa: PLC0415
+
+    with atomic_folder(directory, keep_other_files=True) as tmp:
+        policy.save_pretrained(tmp)
+        for processor in processors:
+            processor.save_pretrained(tmp)
+
+
+# ------------------------------------------------------------------------------------------- commands
+def run_record(cfg: RecordConfig) -> int:
+    from .demos.record import get_task, record  # noqa: PLC0415 (simulators load only for this command)
+
+    spec = get_task(cfg.task, cfg.variant)
+    repo_id = cfg.dataset.repo_id or f"local/{spec.name}{'_' + cfg.variant if cfg.variant else ''}"
+    root = cfg.dataset.root or str(Path("data") / repo_id.replace("/", "__"))
     report = record(
-        args.env,
+        cfg.task,
         root=root,
-        repo_id=args.repo_id,
-        num_episodes=args.num_episodes,
-        seed=args.seed,
-        variant=args.variant,
-        driver=args.driver,
-        max_steps=args.max_steps,
-        push_to_hub=args.push_to_hub,
-        image_size=args.image_size,
-        video=not args.no_video,
+        repo_id=repo_id,
+        num_episodes=cfg.dataset.num_episodes or RECORD_EPISODES.get(spec.name, 50),
+        seed=cfg.seed,
+        variant=cfg.variant,
+        driver=cfg.driver,
+        max_steps=cfg.max_steps,
+        push_to_hub=cfg.push_to_hub,
+        image_size=cfg.image_size,
+        video=cfg.video,
     )
     print(json.dumps({**report.__dict__, "root": str(report.root)}))
     return 0
 
 
-def _cmd_pairs(args: argparse.Namespace) -> int:
+def run_pairs(cfg: PairsConfig) -> int:
     """Build (or check) a dataset's pair cache: in one process, one shard of many, a merge, or via datatrove."""
-    import numpy as np
-    from lerobot.configs import FeatureType
-    from lerobot.utils.feature_utils import dataset_to_policy_features
+    import numpy as np  # noqa: PLC0415
+    from lerobot.configs import FeatureType  # noqa: PLC0415
+    from lerobot.utils.feature_utils import dataset_to_policy_features  # noqa: PLC0415
 
-    from .data import pair_cache_path, pair_inputs
-    from .pairs import action_windows, num_positives
-    from .pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, write_pairs
-    from .policies.class_knn.configuration_class_knn import ClassKnnConfig
+    from .data import pair_cache_path, pair_inputs  # noqa: PLC0415
+    from .pairs import action_windows, num_positives  # noqa: PLC0415
+    from .pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, write_pairs  # noqa: PLC0415
 
-    meta = dataset_metadata(args.repo_id, args.root)
-    cfg = ClassKnnConfig(
-        dtw_horizon=args.horizon, pair_quantile=args.quantile, dtw_scale=args.scale, pair_engine=args.engine,
-        pair_cache_dir=args.cache_dir,
+    if cfg.launcher not in (None, "local", "slurm"):
+        raise SystemExit(f"--launcher must be local or slurm, got {cfg.launcher!r}.")
+    meta = dataset_metadata(cfg.dataset.repo_id, cfg.dataset.root)
+    s = cfg.policy
+    policy = ClassKnnConfig(
+        dtw_horizon=s.dtw_horizon, pair_quantile=s.pair_quantile, dtw_scale=s.dtw_scale, pair_mode=s.pair_mode,
+        pair_engine=s.pair_engine, pair_cache_dir=s.pair_cache_dir,
     )  # fmt: skip
+    if policy.pair_mode == "online":
+        raise SystemExit("--policy.pair_mode=online has no cache to build: it computes DTW on each batch.")
     features = dataset_to_policy_features(meta.features)
-    cfg.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
-    frames, actions, scale = pair_inputs(cfg, meta)
-    path = pair_cache_path(cfg, meta.root)
-    fingerprint = pair_fingerprint(actions, frames.episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale)
-    if args.check:
+    policy.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
+    frames, actions, scale = pair_inputs(policy, meta)
+    path = pair_cache_path(policy, meta.root)
+    fingerprint = pair_fingerprint(
+        actions, frames.episode_index, policy.dtw_horizon, policy.pair_quantile, scale
+    )
+    if cfg.check:
         pairs, why = read_pairs(path, fingerprint)
         print(
             f"{path}: "
@@ -92,36 +285,38 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
         return 0 if pairs is not None else 1
 
     shard_dir = path.with_suffix(".shards")
-    if args.num_shards > 1 or args.merge or args.launcher:
-        from .pairs import shards
+    if cfg.num_shards > 1 or cfg.merge or cfg.launcher:
+        from .pairs import shards  # noqa: PLC0415
 
-        windows = action_windows(actions, frames.episode_index, cfg.dtw_horizon, scale)
-        m = num_positives(len(windows), cfg.pair_quantile)
-        if args.launcher:
-            from .pairs.distributed import run_local, run_slurm
+        windows = action_windows(actions, frames.episode_index, policy.dtw_horizon, scale)
+        m = num_positives(len(windows), policy.pair_quantile)
+        if cfg.launcher:
+            from .pairs.distributed import run_local, run_slurm  # noqa: PLC0415 (datatrove: optional)
 
             shard_dir.mkdir(parents=True, exist_ok=True)
             windows_path = shard_dir / "windows.npy"
             np.save(windows_path, windows)
-            if args.launcher == "slurm":
-                run_slurm(windows_path, shard_dir, args.num_shards, partition=args.partition, m=m,
+            if cfg.launcher == "slurm":
+                run_slurm(windows_path, shard_dir, cfg.num_shards, partition=cfg.partition, m=m,
                           settings_fingerprint=fingerprint)  # fmt: skip
-                print(f"submitted {args.num_shards} shard jobs; merge with `lerobot-class pairs --merge ...`")
+                print(
+                    f"submitted {cfg.num_shards} shard jobs; merge with `lerobot-class pairs --merge=true ...`"
+                )
                 return 0
-            pairs = run_local(windows_path, shard_dir, args.num_shards, args.workers, m=m,
+            pairs = run_local(windows_path, shard_dir, cfg.num_shards, cfg.workers, m=m,
                               settings_fingerprint=fingerprint)  # fmt: skip
-        elif args.merge:
+        elif cfg.merge:
             pairs = shards.merge_shards(shard_dir, fingerprint)
         else:
             t_hi = shards.plan_threshold(windows, m)  # deterministic: every shard agrees on it
-            out = shards.build_shard(windows, m, t_hi, args.shard_index, args.num_shards, shard_dir,
+            out = shards.build_shard(windows, m, t_hi, cfg.shard_index, cfg.num_shards, shard_dir,
                                      settings_fingerprint=fingerprint, progress=True)  # fmt: skip
             print(f"shard written: {out}")
             return 0
         write_pairs(path, pairs, fingerprint)
     else:
-        pairs = load_or_build_pairs(path, actions, frames.episode_index, cfg.dtw_horizon, cfg.pair_quantile, scale,
-                                    args.engine)  # fmt: skip
+        pairs = load_or_build_pairs(path, actions, frames.episode_index, policy.dtw_horizon, policy.pair_quantile,
+                                    scale, policy.pair_engine)  # fmt: skip
     per_frame = 2 * len(pairs) / pairs.n_frames
     print(
         f"{path}: {len(pairs)} positives over {pairs.n_frames} frames, threshold {pairs.threshold:.6g}, "
@@ -130,190 +325,124 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_bank(args: argparse.Namespace) -> int:
+def run_bank(cfg: BankConfig) -> int:
     """Rebuild the bank of a class_knn checkpoint, or make a checkpoint from an exported encoder + a dataset."""
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.policies.factory import make_policy, make_pre_post_processors  # noqa: PLC0415
 
-    from .bank import bank_dataset
-    from .policies.class_knn.configuration_class_knn import ClassKnnConfig
-    from .policies.class_knn.modeling_class_knn import ClassKnnPolicy
+    from .bank import bank_dataset  # noqa: PLC0415
+    from .encoder_io import read_encoder  # noqa: PLC0415
+    from .policies.class_knn.modeling_class_knn import ClassKnnPolicy  # noqa: PLC0415
 
-    meta = dataset_metadata(args.repo_id, args.root)
-    if args.policy_path:
-        path = Path(args.policy_path)
+    meta = dataset_metadata(cfg.dataset.repo_id, cfg.dataset.root)
+    if cfg.policy.path:
+        path = Path(cfg.policy.path)
         policy = ClassKnnPolicy.from_pretrained(str(path), require_bank=False)
-        if args.device:
-            policy.config.device = args.device
-            policy.to(args.device)
+        if cfg.policy.device:
+            policy.config.device = cfg.policy.device
+            policy.to(cfg.policy.device)
         overrides = {"device_processor": {"device": str(policy.config.device)}}
         pre, post = make_pre_post_processors(
             policy.config, pretrained_path=str(path), preprocessor_overrides=overrides
         )
-    elif args.encoder_path:
-        if args.output is None:
-            raise SystemExit("--output is required with --encoder-path (where to write the new checkpoint).")
-        from .encoder_io import read_encoder
-
-        _, spec, _ = read_encoder(args.encoder_path)
-        fields = spec.config_fields()
-        cfg = ClassKnnConfig(
-            encoder_path=args.encoder_path, device=args.device or "cpu", push_to_hub=False, **fields
+    elif cfg.policy.encoder_path:
+        _require(
+            cfg.output_dir, "--output_dir", "where to write the new checkpoint (with --policy.encoder_path)"
         )
-        policy = make_policy(cfg, ds_meta=meta)
-        pre, post = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+        _, spec, _ = read_encoder(cfg.policy.encoder_path)
+        policy_cfg = ClassKnnConfig(
+            encoder_path=cfg.policy.encoder_path, device=cfg.policy.device or "cpu", push_to_hub=False,
+            **spec.config_fields(),
+        )  # fmt: skip
+        policy = make_policy(policy_cfg, ds_meta=meta)
+        pre, post = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)
     else:
         raise SystemExit(
-            "Give --policy.path (a class_knn checkpoint) or --encoder-path (an exported encoder)."
+            "Give --policy.path (a class_knn checkpoint) or --policy.encoder_path (an exported encoder)."
         )
-    dataset = bank_dataset(args.repo_id, args.root, meta.fps, policy.config.chunk_size)
+    dataset = bank_dataset(cfg.dataset.repo_id, cfg.dataset.root, meta.fps, policy.config.chunk_size)
     policy.refresh_bank(dataset=dataset, preprocessor=pre)
-    out = Path(args.output) if args.output else Path(args.policy_path)
+    out = Path(cfg.output_dir) if cfg.output_dir else Path(cfg.policy.path)
     save_policy_atomically(policy, out, pre, post)
     print(f"bank of {policy.config.bank_size} frames written to {out}")
     return 0
 
 
-def save_policy_atomically(policy, directory: Path, *processors) -> None:
-    """Write the policy (and its processors) as a whole new folder, swapped in for `directory` in one step.
+def run_export(cfg: ExportConfig) -> int:
+    from .export import export_encoder  # noqa: PLC0415
 
-    A reader (or a run killed mid-save) sees the old checkpoint or the new one, never a mix of the two; files
-    of the old folder that are not rewritten (e.g. train_config.json) are carried over.
-    """
-    from .atomic import atomic_folder
-
-    with atomic_folder(directory, keep_other_files=True) as tmp:
-        policy.save_pretrained(tmp)
-        for processor in processors:
-            processor.save_pretrained(tmp)
-
-
-def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import export_encoder
-
-    out = export_encoder(args.policy_path, args.output, push_to_hub=args.push_to_hub, repo_id=args.repo_id)
+    _require(cfg.policy.path, "--policy.path", "the class_knn checkpoint whose encoder to export")
+    _require(cfg.output_dir, "--output_dir", "where to write the encoder folder")
+    out = export_encoder(cfg.policy.path, cfg.output_dir, push_to_hub=cfg.push_to_hub, repo_id=cfg.repo_id)
     print(f"encoder exported to {out}")
     return 0
 
 
-def _cmd_quickstart(args: argparse.Namespace) -> int:
+def run_quickstart(cfg: QuickstartConfig) -> int:
     """The main job on a small embedded default: record, pretrain CLASS, build the bank, roll out."""
-    from .quickstart import quickstart
+    from .quickstart import quickstart  # noqa: PLC0415
 
     quickstart(
-        task=args.env, output_dir=args.output_dir, episodes=args.episodes, steps=args.steps,
-        eval_episodes=args.eval_episodes, device=args.device, backbone_weights=args.backbone_weights,
-        baseline=not args.no_baseline,
+        task=cfg.task, output_dir=cfg.output_dir, episodes=cfg.dataset.num_episodes, steps=cfg.steps,
+        eval_episodes=cfg.eval.n_episodes, device=cfg.policy.device,
+        backbone_weights=cfg.policy.pretrained_backbone_weights, baseline=cfg.baseline,
     )  # fmt: skip
     return 0
 
 
-def _image_size(text: str) -> tuple[int, int]:
-    """`HxW` (e.g. `120x160`) -> (height, width)."""
+COMMANDS: dict[str, tuple[type, Callable[..., int]]] = {
+    "record": (RecordConfig, run_record),
+    "pairs": (PairsConfig, run_pairs),
+    "bank": (BankConfig, run_bank),
+    "export": (ExportConfig, run_export),
+    "quickstart": (QuickstartConfig, run_quickstart),
+}
+
+
+def _usage() -> str:
+    lines = [f"  {name:<11} {cls.__doc__.splitlines()[0]}" for name, (cls, _) in COMMANDS.items()]
+    return (
+        "usage: lerobot-class <command> [--flag=value ...]   (lerobot-class <command> --help lists the flags)\n\n"
+        "commands:\n" + "\n".join(lines)
+    )
+
+
+def parse(argv: list[str]) -> tuple[Callable[..., int], object]:
+    """(command function, its parsed draccus config) for `lerobot-class` arguments."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        raise SystemExit(0 if argv else 2)
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        raise SystemExit(f"Unknown command {name!r}; valid commands: {', '.join(COMMANDS)}.\n\n{_usage()}")
+    config_class, run = COMMANDS[name]
     try:
-        height, width = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 120x160, got {text!r}") from None
-    if height <= 0 or width <= 0:
-        raise argparse.ArgumentTypeError(f"image size must be positive, got {text!r}")
-    return height, width
+        return run, draccus.parse(config_class=config_class, args=rest, prog=f"lerobot-class {name}")
+    except (DecodingError, ParsingError, ValueError) as err:  # a bad flag value: name it, no traceback
+        raise SystemExit(
+            f"lerobot-class {name}: {_why(err)}{_culprit(config_class, rest)}\n"
+            f"(`lerobot-class {name} --help` lists the flags)"
+        ) from None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lerobot-class", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+def _why(err: Exception) -> Exception:
+    """The config's own check (its __post_init__) rather than draccus' "could not instantiate" wrapper."""
+    return err.__cause__ if isinstance(err, ParsingError) and err.__cause__ is not None else err
 
-    p = sub.add_parser("record", help="record scripted demonstrations into a LeRobotDataset")
-    p.add_argument("--env", default="pusht", help="task name (pusht, aloha_transfer_cube, fetch_push)")
-    p.add_argument("--variant", default=None, help="heterogeneous variant (rand_color, dyn_cam)")
-    p.add_argument("--num-episodes", type=int, default=None)
-    p.add_argument("--root", default=None)
-    p.add_argument("--repo-id", default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--driver",
-        default="expert",
-        help="expert (default), random (smoke-test data), or a task-specific driver (pusht: feedback, "
-        "feedback_dart: the memoryless expert, with DART noise on the executed targets)",
-    )
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument(
-        "--no-video",
-        action="store_true",
-        help="store frames as PNG images, not AV1 video (faster CPU training)",
-    )
-    p.add_argument("--push-to-hub", action="store_true")
-    p.add_argument(
-        "--image-size",
-        type=_image_size,
-        default=None,
-        metavar="HxW",
-        help="render the camera at this size, e.g. 120x160 (aloha_transfer_cube; default: the task's own)",
-    )
-    p.set_defaults(func=_cmd_record)
 
-    p = sub.add_parser("pairs", help="build (or --check) the DTW pair cache of a dataset")
-    _add_dataset_args(p)
-    p.add_argument("--horizon", type=int, default=16)
-    p.add_argument("--quantile", type=float, default=0.025)
-    p.add_argument("--scale", type=float, nargs="*", default=None)
-    p.add_argument("--engine", default="auto")
-    p.add_argument("--cache-dir", default=None)
-    p.add_argument("--num-shards", type=int, default=1, help="split the anchor rows into this many shards")
-    p.add_argument(
-        "--shard-index", type=int, default=0, help="build only this shard (one process / GPU each)"
-    )
-    p.add_argument("--merge", action="store_true", help="merge the finished shards into the cache")
-    p.add_argument(
-        "--launcher", choices=["local", "slurm"], default=None, help="run all shards via datatrove"
-    )
-    p.add_argument("--workers", type=int, default=2, help="local datatrove workers")
-    p.add_argument("--partition", default=None, help="slurm partition")
-    p.add_argument("--check", action="store_true", help="only report whether a valid cache exists")
-    p.set_defaults(func=_cmd_pairs)
-
-    p = sub.add_parser("bank", help="rebuild a class_knn checkpoint's kNN bank on a dataset")
-    p.add_argument("--policy.path", dest="policy_path", default=None, help="a class_knn checkpoint")
-    p.add_argument("--encoder-path", default=None, help="or: an exported CLASS encoder (folder or Hub id)")
-    _add_dataset_args(p)
-    p.add_argument("--output", default=None, help="write the checkpoint here (default: in place)")
-    p.add_argument("--device", default=None)
-    p.set_defaults(func=_cmd_bank)
-
-    p = sub.add_parser("export", help="export a standalone CLASS encoder (optionally push it to the Hub)")
-    p.add_argument("--policy.path", dest="policy_path", required=True)
-    p.add_argument("--output", required=True)
-    p.add_argument("--push-to-hub", action="store_true")
-    p.add_argument("--repo-id", default=None)
-    p.set_defaults(func=_cmd_export)
-
-    p = sub.add_parser(
-        "quickstart", help="record -> pretrain -> bank -> kNN rollout on a small embedded default"
-    )
-    p.add_argument("--env", default="fetch_push", help="fetch_push (default) or pusht")
-    p.add_argument("--output-dir", default="outputs/quickstart")
-    p.add_argument(
-        "--episodes", type=int, default=None, help="demonstrations to record (default: the preset)"
-    )
-    p.add_argument("--steps", type=int, default=None, help="pretraining steps (default: the preset)")
-    p.add_argument("--eval-episodes", type=int, default=None)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--backbone-weights", default="null", help="torchvision weights name, or null (offline)")
-    p.add_argument("--no-baseline", action="store_true", help="skip the knn_random (untrained encoder) run")
-    p.set_defaults(func=_cmd_quickstart)
-    return parser
+def _culprit(config_class: type, argv: list[str]) -> str:
+    """` (in --flag=value)` for the one argument that does not parse on its own, when there is one."""
+    for arg in argv:
+        try:
+            draccus.parse(config_class=config_class, args=[arg])
+        except (DecodingError, ParsingError, ValueError):
+            return f" (in {arg})"
+    return ""
 
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True)
-    args = build_parser().parse_args(argv)
-    if args.command == "record":
-        from .demos.record import get_task
-
-        spec = get_task(args.env, args.variant)
-        defaults = {"pusht": 206, "aloha_transfer_cube": 100}
-        args.num_episodes = args.num_episodes or defaults.get(spec.name, 50)
-        args.repo_id = args.repo_id or f"local/{spec.name}{'_' + args.variant if args.variant else ''}"
-    return args.func(args)
+    run, cfg = parse(list(sys.argv[1:] if argv is None else argv))
+    return run(cfg)
 
 
 if __name__ == "__main__":

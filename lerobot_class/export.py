@@ -73,7 +73,7 @@ def push_encoder(folder: str | Path, repo_id: str | None) -> str:
     from huggingface_hub import HfApi  # noqa: PLC0415 (network path only)
 
     if not repo_id:
-        raise ValueError("--repo-id is required with --push-to-hub.")
+        raise ValueError("--repo_id is required with --push_to_hub=true.")
     check_encoder_folder(folder)
     try:
         api = HfApi()

@@ -66,7 +66,7 @@ def train_and_eval(
     steps: int,
     eval_episodes: int,
     device: str,
-    backbone_weights: str,
+    backbone_weights: str | None,
     extra: tuple[str, ...] = (),
 ) -> dict:
     """lerobot-train one class_knn run into `out/name`, then lerobot-eval its last checkpoint."""
@@ -78,7 +78,7 @@ def train_and_eval(
     _run([
         py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
         f"--dataset.root={data}", "--policy.push_to_hub=false",
-        f"--policy.pretrained_backbone_weights={backbone_weights}", f"--policy.device={device}",
+        f"--policy.pretrained_backbone_weights={backbone_weights or 'null'}", f"--policy.device={device}",
         f"--batch_size={preset.batch_size}", f"--steps={steps}", f"--save_freq={steps}", "--num_workers=0",
         f"--output_dir={train_dir}", "--policy.scheduler_warmup_steps=50", f"--log_freq={max(1, steps // 10)}",
         *preset.policy_args, *extra,
@@ -107,7 +107,7 @@ def quickstart(
     steps: int | None = None,
     eval_episodes: int | None = None,
     device: str = "cpu",
-    backbone_weights: str = "null",
+    backbone_weights: str | None = None,
     baseline: bool = True,
 ) -> dict:
     """Record -> pretrain -> bank -> rollout; returns (and prints) CLASS's and knn_random's success rates."""

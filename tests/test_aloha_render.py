@@ -204,15 +204,14 @@ def test_old_sidecar_resumes_at_the_default_size(tmp_path):
 
 
 def test_cli_image_size_flag():
-    from lerobot_class.cli import build_parser
+    from lerobot_class.cli import parse
 
-    parser = build_parser()
-    args = parser.parse_args(["record", "--env", "aloha_transfer_cube", "--image-size", "120x160"])
-    assert args.image_size == (120, 160)
-    assert parser.parse_args(["record"]).image_size is None
-    for bad in ("120", "0x160", "axb"):
-        with pytest.raises(SystemExit):
-            parser.parse_args(["record", "--image-size", bad])
+    _, cfg = parse(["record", "--task=aloha_transfer_cube", "--image_size=[120,160]"])
+    assert cfg.image_size == (120, 160)
+    assert parse(["record"])[1].image_size is None
+    for bad in ("[120]", "[0,160]", "[a,b]"):
+        with pytest.raises(SystemExit, match="image_size"):
+            parse(["record", f"--image_size={bad}"])
 
 
 @pytest.mark.slow

@@ -44,8 +44,8 @@ def truncated_video(pusht_dataset, tmp_path):
 
 def test_truncated_video_pairs_still_build(truncated_video, capsys):
     repo_id, root, _ = truncated_video
-    code = cli.main(["pairs", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", "--engine=aeon",
-                     "--quantile=0.05"])  # fmt: skip
+    code = cli.main(["pairs", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", "--policy.pair_engine=aeon",
+                     "--policy.pair_quantile=0.05"])  # fmt: skip
     assert code == 0
     assert list((root / "class_pairs").glob("pairs-h16-q0.05.npz"))
     frames = LeRobotDatasetMetadata(repo_id, root=root).total_frames

@@ -174,7 +174,7 @@ def test_train_then_eval_fetch(env_type, tmp_path_factory, tmp_path):
 
 
 def test_record_push_to_hub_keeps_our_card(tmp_path, monkeypatch):
-    """`lerobot-class record --push-to-hub`: the card LeRobot uploads is ours (the Hub calls are faked)."""
+    """`lerobot-class record --push_to_hub=true`: the card LeRobot uploads is ours (the Hub calls are faked)."""
     from lerobot_class import cli
 
     sent: dict[str, str] = {}
@@ -205,13 +205,13 @@ def test_record_push_to_hub_keeps_our_card(tmp_path, monkeypatch):
     monkeypatch.setattr("huggingface_hub.repocard.upload_file", fake_upload_file)
     monkeypatch.setattr("huggingface_hub.repocard.RepoCard.validate", lambda self, repo_type=None: None)
     root = tmp_path / "rec"
-    assert cli.main(["record", "--env=pusht", "--driver=random", "--num-episodes=1", "--max-steps=6", "--seed=4",
-                     f"--root={root}", "--repo-id=someone/pusht_class", "--push-to-hub"]) == 0  # fmt: skip
+    assert cli.main(["record", "--task=pusht", "--driver=random", "--dataset.num_episodes=1", "--max_steps=6", "--seed=4",
+                     f"--dataset.root={root}", "--dataset.repo_id=someone/pusht_class", "--push_to_hub=true"]) == 0  # fmt: skip
     assert sent["repo_id"] == "someone/pusht_class"
     card = sent["README.md"]  # what card.push_to_hub uploads last, replacing the folder's README
     local = (root / "README.md").read_text()
     assert card == local == sent["folder README.md"]
-    assert "Recorded with `lerobot-class record --env pusht --seed 4" in card
+    assert "Recorded with `lerobot-class record --task=pusht --seed=4" in card
     assert "- expert: random-walk driver" in card and "- episodes: 1 recorded, 0 dropped" in card
     assert "This dataset was created using [LeRobot]" in card  # LeRobot's own template and metadata
     assert '"total_episodes": 1' in card

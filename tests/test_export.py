@@ -105,12 +105,12 @@ def test_bank_command_rebuilds_and_builds_from_an_encoder(exported, pusht_datase
     original = ClassKnnPolicy.from_pretrained(ckpt).eval()
     rebuilt_dir = tmp_path / "rebuilt"
     assert main(["bank", f"--policy.path={ckpt}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
-                 f"--output={rebuilt_dir}"]) == 0  # fmt: skip
+                 f"--output_dir={rebuilt_dir}"]) == 0  # fmt: skip
     rebuilt = ClassKnnPolicy.from_pretrained(rebuilt_dir).eval()
     torch.testing.assert_close(rebuilt.bank_keys, original.bank_keys)
     from_encoder = tmp_path / "from_encoder"
-    assert main(["bank", f"--encoder-path={enc}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
-                 f"--output={from_encoder}"]) == 0  # fmt: skip
+    assert main(["bank", f"--policy.encoder_path={enc}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+                 f"--output_dir={from_encoder}"]) == 0  # fmt: skip
     assert (from_encoder / "policy_preprocessor.json").exists()
     new = ClassKnnPolicy.from_pretrained(from_encoder).eval()
     assert new.config.bank_size == original.config.bank_size

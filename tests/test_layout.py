@@ -79,7 +79,9 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_import_cycles():
     graph = {_module_name(p): _top_level_imports(p) for p in PACKAGE.rglob("*.py")}
-    graph = {k: {m for m in v if not k.startswith(m + ".") and m != "lerobot_class"} for k, v in graph.items()}
+    graph = {
+        k: {m for m in v if not k.startswith(m + ".") and m != "lerobot_class"} for k, v in graph.items()
+    }
     assert graph["lerobot_class.demos.record"] >= {"lerobot_class.demos.fetch_expert"}  # the graph is read
     assert _cycles(graph) == []
 
@@ -117,3 +119,22 @@ def test_the_plugin_registers_without_importing_modeling(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_every_config_field_is_documented():
+    """Each field a config class declares itself is named in its docstring (LeRobot's base fields are
+    documented on PreTrainedConfig / DiffusionConfig)."""
+    import dataclasses
+
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_class import ClassDiffusionConfig, ClassKnnConfig
+
+    for cls, base in ((ClassKnnConfig, "PreTrainedConfig"), (ClassDiffusionConfig, DiffusionConfig)):
+        own = set(cls.__annotations__)
+        assert own, cls
+        doc = cls.__doc__ or ""
+        missing = sorted(f for f in own if f not in doc)
+        assert missing == [], (cls.__name__, missing)
+        names = {f.name for f in dataclasses.fields(cls)}
+        assert own <= names, base

@@ -15,8 +15,8 @@ pytest.importorskip("gymnasium_robotics")
 @pytest.mark.slow
 def test_quickstart_tiny(tmp_path):
     out = tmp_path / "qs"
-    cmd = [sys.executable, "-m", "lerobot_class.cli", "quickstart", f"--output-dir={out}", "--episodes=3",
-           "--steps=2", "--eval-episodes=1"]  # fmt: skip
+    cmd = [sys.executable, "-m", "lerobot_class.cli", "quickstart", f"--output_dir={out}", "--dataset.num_episodes=3",
+           "--steps=2", "--eval.n_episodes=1"]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=1500)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     result = json.loads((out / "quickstart_result.json").read_text())

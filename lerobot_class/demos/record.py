@@ -16,7 +16,6 @@ import logging
 import os
 import shutil
 import signal
-import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
@@ -27,7 +26,15 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..atomic import clean_abandoned, fsync_dir, fsync_tree, replace_folder, temp_sibling, write_json
+from ..atomic import (
+    clean_abandoned,
+    fsync_dir,
+    fsync_tree,
+    replace_folder,
+    temp_sibling,
+    write_json,
+    write_text,
+)
 from ..envs.fetch import FPS as FETCH_FPS
 from ..envs.fetch import MAX_STEPS as FETCH_MAX_STEPS
 from .fetch_expert import FEATURES as FETCH_FEATURES
@@ -51,7 +58,7 @@ class TaskSpec:
     make_env: Callable[[str | None], gym.Env]
     to_frame: Callable[[dict, np.ndarray], dict[str, np.ndarray]]
     expert: Callable[[], Driver]
-    # Further drivers of this task by name (`record --driver NAME`), e.g. another expert.
+    # Further drivers of this task by name (`record --driver=NAME`), e.g. another expert.
     other_drivers: dict[str, Callable[[], Driver]] = field(default_factory=dict)
     # The video feature the env can render at any (height, width), with `make_env(variant, image_size=)`.
     sized_image: str | None = None
@@ -75,7 +82,7 @@ class TaskSpec:
             return self
         height, width = (int(v) for v in image_size)
         if self.sized_image is None:
-            raise ValueError(f"Task {self.name!r} records at a fixed image size; drop --image-size for it.")
+            raise ValueError(f"Task {self.name!r} records at a fixed image size; drop --image_size for it.")
         if height <= 0 or width <= 0:
             raise ValueError(f"image_size must be positive (height, width), got {tuple(image_size)}.")
         feature = self.features[self.sized_image]
@@ -141,7 +148,7 @@ class PushTExpertDriver(Driver):
         return np.asarray(self.expert.act(), dtype=np.float32)
 
 
-PUSHT_DART_STD = 10.0  # px of executed-target noise for `--driver feedback_dart`
+PUSHT_DART_STD = 10.0  # px of executed-target noise for `--driver=feedback_dart`
 
 
 class PushTFeedbackDriver(Driver):
@@ -381,7 +388,7 @@ def _read_state(root: Path) -> RecordState | None:
     except (ValueError, TypeError) as err:
         raise RecordingNotResumableError(
             f"{root} cannot be resumed: its recording sidecar {path} is unreadable ({err}). "
-            "Delete the root or choose another --root."
+            "Delete the root or choose another --dataset.root."
         ) from err
 
 
@@ -436,7 +443,7 @@ def record(
     if state is not None and not state.same_recording(wanted):
         raise FileExistsError(
             f"{root} holds a different recording ({asdict(state)}); refusing to mix it with {asdict(wanted)}. "
-            "Choose another --root."
+            "Choose another --dataset.root."
         )
     if state is None and root.exists() and any(root.iterdir()):
         raise FileExistsError(f"{root} exists and is not a recording of this tool; refusing to overwrite it.")
@@ -651,7 +658,7 @@ def _snapshot_committed(root: Path) -> None:
 def _not_resumable(root: Path, what: str) -> RecordingNotResumableError:
     return RecordingNotResumableError(
         f"{root} cannot be resumed: {what}. Its intact episodes cannot be told apart from damaged ones; "
-        "delete the root (or choose another --root) and record again."
+        "delete the root (or choose another --dataset.root) and record again."
     )
 
 
@@ -838,9 +845,9 @@ def dataset_card_kwargs(repo_id: str, spec: TaskSpec, state: RecordState, report
         if state.driver == "random"
         else (f"lerobot_class scripted {spec.name} expert")
     )
-    variant_flag = " --variant " + state.variant if state.variant else ""
-    description = f"""Recorded with `lerobot-class record --env {spec.name}{variant_flag} --seed {state.seed} \
---num-episodes {state.recorded}` (lerobot_policy_class), for CLASS (Contrastive Learning via Action Sequence \
+    variant_flag = " --variant=" + state.variant if state.variant else ""
+    description = f"""Recorded with `lerobot-class record --task={spec.name}{variant_flag} --seed={state.seed} \
+--dataset.num_episodes={state.recorded}` (lerobot_policy_class), for CLASS (Contrastive Learning via Action Sequence \
 Supervision).
 
 - task: {spec.description}
@@ -869,8 +876,5 @@ def write_dataset_card(
     kwargs = dataset_card_kwargs(repo_id, spec, state, report)
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     card = create_lerobot_dataset_card(dataset_info=meta.info, repo_id=repo_id, **kwargs)
-    fd, tmp = tempfile.mkstemp(dir=root, prefix=".README.md.", suffix=".tmp")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(str(card))
-    os.replace(tmp, root / "README.md")
+    write_text(Path(root) / "README.md", str(card))
     return kwargs

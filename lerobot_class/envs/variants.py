@@ -50,7 +50,6 @@ class PushTRandColor(_EpisodeRng):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         bg, (goal, tee, agent) = sample_distinct_colors(self._episode_rng(seed))
-        self.colors = {"background": bg, "goal": goal, "tee": tee, "agent": agent}
         base = self.env.unwrapped
         for shape in base.block.shapes:
             shape.color = (*tee.tolist(), 255)

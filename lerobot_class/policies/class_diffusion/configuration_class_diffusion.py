@@ -16,7 +16,22 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 @PreTrainedConfig.register_subclass("class_diffusion")
 @dataclass
 class ClassDiffusionConfig(DiffusionConfig):
-    """Diffusion Policy whose image encoder starts from an exported CLASS encoder (`encoder_path`)."""
+    """Diffusion Policy whose image encoder starts from an exported CLASS encoder (`encoder_path`).
+
+    Fields of our own (every other field is `DiffusionConfig`'s, documented there):
+        encoder_path: the exported CLASS encoder (a local folder or a Hub repo id) whose `rgb.backbone` /
+            `rgb.pool` weights initialise every Diffusion RGB encoder; its crop, resize and keypoints are
+            adopted when not set here.
+        encoder_lr: learning rate of the pretrained image encoder (the head trains at `optimizer_lr`).
+    Defaults changed to the paper's recipe:
+        n_obs_steps, horizon, n_action_steps: T_o 1, T_p 16, T_a 12.
+        noise_scheduler_type, num_inference_steps, prediction_type: DDIM, 16 steps, epsilon.
+        optimizer_lr, optimizer_weight_decay, optimizer_betas: the head's AdamW (1e-4, 1e-6, (0.9, 0.99)).
+        use_group_norm: GroupNorm, as the CLASS encoder.
+        pretrained_backbone_weights: None (the CLASS encoder brings its weights; LeRobot refuses GroupNorm
+            on top of ImageNet weights).
+        crop_shape: None: taken from the CLASS encoder (or no crop without one).
+    """
 
     encoder_path: str | None = None
     encoder_lr: float = 1e-5
@@ -31,6 +46,10 @@ class ClassDiffusionConfig(DiffusionConfig):
     optimizer_weight_decay: float = 1e-6
     optimizer_betas: tuple = (0.9, 0.99)
     use_group_norm: bool = True
-    # The CLASS encoder brings its own weights; LeRobot refuses GroupNorm on top of ImageNet weights.
     pretrained_backbone_weights: str | None = None
-    crop_shape: tuple[int, int] | None = None  # None: taken from the CLASS encoder (or no crop)
+    crop_shape: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.encoder_lr < 0:
+            raise ValueError(f"encoder_lr must be >= 0 (0 freezes the CLASS encoder), got {self.encoder_lr}.")

@@ -26,6 +26,8 @@ from lerobot.optim import OptimizerConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION
 
+from ...pairs import ENGINES as PAIR_ENGINES
+
 
 @OptimizerConfig.register_subclass("lars")
 @dataclass
@@ -47,41 +49,69 @@ class LarsConfig(OptimizerConfig):
         return Lars(params, **kwargs)
 
 
-PAIR_MODES = ("precomputed", "online")
+PAIR_MODES = ("precomputed", "approximate", "online")
+RETRIEVAL_INDEXES = ("exact", "faiss")
 
 
 @PreTrainedConfig.register_subclass("class_knn")
 @dataclass
 class ClassKnnConfig(PreTrainedConfig):
-    """CLASS with non-parametric (kNN) evaluation.
+    """CLASS with non-parametric (kNN) evaluation. Every field, by stage (LeRobot's own fields, e.g. `device`,
+    `use_amp`, `push_to_hub`, `repo_id`, are documented on `PreTrainedConfig`):
 
+    Acting:
+        n_obs_steps: observations per decision; CLASS encodes the current frame only (1).
+        chunk_size: actions per retrieved chunk (the bank stores each frame's next `chunk_size` actions).
+        n_action_steps: actions of a chunk executed before the next retrieval (<= chunk_size).
+        normalization_mapping: LeRobot normalisation per feature type (images mean/std, state and actions
+            min/max; the DTW windows and the bank's chunks use the normalised actions).
     Pair cache:
         dtw_horizon: length of the future action window compared by DTW (the paper's 16).
         pair_quantile: global quantile K: the floor(K * P) closest of all P frame pairs are positives.
         dtw_scale: optional per-action-dimension factor applied before DTW (e.g. 0.5 on 6-D rotation dims).
-        pair_mode: "precomputed" (the exact on-disk cache) or "online" (DTW of each batch on the fly, the
-            threshold and CDF estimated from `online_sample_size` sampled frames; paper Appendix B).
-        pair_engine: engine of the precomputed cache ("auto" picks the fastest exact one available).
+        pair_mode: "precomputed" (the exact on-disk cache), "approximate" (an on-disk cache whose candidates
+            come from an ANN index over the windows, exact DTW on them; for datasets of 100k+ frames; needs
+            the `[index]` extra) or "online" (DTW of each batch on the fly, the threshold and CDF estimated
+            from `online_sample_size` sampled frames; paper Appendix B).
+        pair_engine: exact DTW engine of the cache: "auto" (torch on CUDA, else numba), "numba", "torch" or
+            "aeon" (the reference, slow).
         pair_cache_dir: where the cache lives (default: `<dataset root>/class_pairs`).
+        online_sample_size: frames sampled to estimate the online mode's threshold and CDF.
     Encoder:
-        ResNet-18 with GroupNorm and a spatial softmax per camera (shared weights across cameras), ImageNet
-        initialised unless `pretrained_backbone_weights=None`; random crop (`crop_ratio` of the image) and
-        Gaussian noise (`noise_std`, in normalised pixel units) in training, center crop otherwise;
-        `crop_shape` (H, W) overrides `crop_ratio`.
-        Datasets without cameras get a small MLP over the state instead (`state_feature_dim` outputs).
-        `encoder_path`: start from an exported CLASS encoder (a local folder or a Hub repo id).
-    Pretraining: soft InfoNCE with `temperature`, LARS + cosine schedule, EMA of the encoder.
-        `train_bf16`: bf16 autocast of the pretraining forward/backward where bf16 is native (CUDA with bf16,
-        a CPU with AVX512-BF16 / AMX / ARM BF16), fp32 elsewhere; the keypoints, the loss, the bank and
-        acting stay fp32. An active lerobot-train autocast (`use_amp`) takes precedence.
-        `channels_last`: NHWC input to the backbone (off by default: no gain measured on this CPU; for GPUs).
-    kNN: `k_nn` neighbours by cosine similarity, softmax(cos / `tau_nn`) weights over their chunks;
-        `retrieval_index="faiss"` searches a FAISS IVF index (`retrieval_nprobe` lists) for huge banks.
-    Bank: `bank_size` rows (one per training frame); set from the dataset when a policy is built for
-        training, read back from config.json when a checkpoint is loaded.
-    Learning signal: at every checkpoint, the last `heldout_fraction` of episodes (at least one) are
-        retrieved against a bank of the others; the kNN chunk error of the trained and of the untrained
-        encoder goes to `heldout_retrieval.json` and the training log (0 disables it).
+        vision_backbone: a torchvision ResNet ("resnet18" in the paper).
+        pretrained_backbone_weights: torchvision weights to start from (None: random initialisation).
+        use_group_norm: GroupNorm instead of BatchNorm in the backbone (the paper's choice; batch-free).
+        spatial_softmax_num_keypoints: keypoints of the spatial softmax (2 features each, per camera).
+        resize_shape: (H, W) every camera is resized to before cropping (None: the dataset's size), e.g. a
+            64x64 CPU preset.
+        crop_ratio: side of the random (training) / center (acting) crop, as a fraction of the image.
+        crop_shape: (H, W) of the crop; overrides `crop_ratio`.
+        noise_std: std of the Gaussian noise added in training, in normalised pixel units.
+        state_hidden_dim, state_feature_dim: the MLP over `observation.state` used when there is no camera.
+        encoder_path: start from an exported CLASS encoder (a local folder or a Hub repo id).
+    Pretraining (soft InfoNCE, LARS + cosine schedule, EMA of the encoder):
+        temperature: InfoNCE temperature (0.05).
+        optimizer_lr, optimizer_momentum, optimizer_weight_decay, optimizer_grad_clip_norm: LARS preset.
+        scheduler_warmup_steps: linear warmup of the cosine schedule.
+        use_ema, ema_power, ema_max_decay: the EMA copy of the encoder that builds the bank and acts.
+        train_bf16: bf16 autocast of the pretraining forward/backward where bf16 is native (CUDA with bf16,
+            a CPU with AVX512-BF16 / AMX / ARM BF16), fp32 elsewhere; the keypoints, the loss, the bank and
+            acting stay fp32. An active lerobot-train autocast (`use_amp`) takes precedence.
+        channels_last: NHWC input to the backbone (off by default: no gain measured on this CPU; for GPUs).
+    Retrieval:
+        k_nn: neighbours retrieved by cosine similarity (64).
+        tau_nn: softmax temperature over the neighbours' cosine similarities.
+        use_state_in_keys: append the normalised state to the bank's keys (and to the query).
+        retrieval_index: "exact" (a matrix product over the bank) or "faiss" (an IVF index, for huge banks).
+        retrieval_nprobe: IVF lists searched with `retrieval_index="faiss"`.
+    Bank:
+        bank_size: rows (one per training frame); set from the dataset when a policy is built for training,
+            read back from config.json when a checkpoint is loaded.
+        bank_batch_size, bank_num_workers: batch size and DataLoader workers of the bank's encoding pass.
+    Learning signal:
+        heldout_fraction: at every checkpoint, the last `heldout_fraction` of episodes (at least one) are
+            retrieved against a bank of the others; the kNN chunk error of the trained and of the untrained
+            encoder goes to `heldout_retrieval.json` and the training log (0 disables it).
     """
 
     n_obs_steps: int = 1
@@ -156,8 +186,24 @@ class ClassKnnConfig(PreTrainedConfig):
             raise ValueError(f"crop_ratio must be in (0, 1], got {self.crop_ratio}.")
         if self.k_nn < 1 or self.tau_nn <= 0 or self.temperature <= 0:
             raise ValueError("k_nn must be >= 1 and tau_nn, temperature > 0.")
-        if self.retrieval_index not in ("exact", "faiss"):
-            raise ValueError(f"retrieval_index must be 'exact' or 'faiss', got {self.retrieval_index!r}.")
+        if self.retrieval_index not in RETRIEVAL_INDEXES:
+            raise ValueError(
+                f"retrieval_index must be one of {RETRIEVAL_INDEXES}, got {self.retrieval_index!r}."
+            )
+        if self.pair_engine not in ("auto", *PAIR_ENGINES):
+            raise ValueError(
+                f"pair_engine must be one of {('auto', *PAIR_ENGINES)}, got {self.pair_engine!r}."
+            )
+        if self.n_obs_steps != 1:
+            raise ValueError(
+                f"CLASS encodes the current frame only: n_obs_steps must be 1, got {self.n_obs_steps}."
+            )
+        if self.dtw_horizon < 1 or self.chunk_size < 1 or self.n_action_steps < 1:
+            raise ValueError("dtw_horizon, chunk_size and n_action_steps must be >= 1.")
+        for name in ("resize_shape", "crop_shape"):
+            value = getattr(self, name)
+            if value is not None and (len(value) != 2 or min(value) < 1):
+                raise ValueError(f"{name} must be (height, width) of positive ints, got {value!r}.")
         if not 0.0 <= self.heldout_fraction < 1.0:
             raise ValueError(
                 f"heldout_fraction must lie in [0, 1) (0 disables the held-out metric), got "
