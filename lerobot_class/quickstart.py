@@ -57,39 +57,50 @@ def _run(cmd: list[str]) -> None:
     subprocess.run(cmd, check=True)
 
 
-def train_and_eval(
+def train(
     name: str,
     data: Path,
     repo_id: str,
     out: Path,
     preset: Preset,
     steps: int,
-    eval_episodes: int,
     device: str,
     backbone_weights: str | None,
     extra: tuple[str, ...] = (),
-) -> dict:
-    """lerobot-train one class_knn run into `out/name`, then lerobot-eval its last checkpoint."""
-    train_dir, eval_dir = out / name, out / f"{name}_eval"
-    for d in (train_dir, eval_dir):
-        if d.exists():
-            shutil.rmtree(d)
-    py = sys.executable
+    save_freq: int | None = None,
+) -> Path:
+    """lerobot-train one class_knn run into `out/name` (a fresh folder); returns its checkpoints folder."""
+    train_dir = out / name
+    if train_dir.exists():
+        shutil.rmtree(train_dir)
     _run([
-        py, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={data}", "--policy.push_to_hub=false",
+        sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn",
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", "--policy.push_to_hub=false",
         f"--policy.pretrained_backbone_weights={backbone_weights or 'null'}", f"--policy.device={device}",
-        f"--batch_size={preset.batch_size}", f"--steps={steps}", f"--save_freq={steps}", "--num_workers=0",
-        f"--output_dir={train_dir}", "--policy.scheduler_warmup_steps=50", f"--log_freq={max(1, steps // 10)}",
-        *preset.policy_args, *extra,
+        f"--batch_size={preset.batch_size}", f"--steps={steps}", f"--save_freq={save_freq or steps}",
+        "--num_workers=0", f"--output_dir={train_dir}", "--policy.scheduler_warmup_steps=50",
+        f"--log_freq={max(1, steps // 10)}", *preset.policy_args, *extra,
     ])  # fmt: skip
-    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    return train_dir / "checkpoints"
+
+
+def evaluate(checkpoint: Path, eval_dir: Path, preset: Preset, eval_episodes: int, device: str) -> dict:
+    """lerobot-eval a checkpoint's pretrained_model into `eval_dir` (a fresh folder); LeRobot's overall figures."""
+    if eval_dir.exists():
+        shutil.rmtree(eval_dir)
     _run([
-        py, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", *preset.env_args,
+        sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", *preset.env_args,
         f"--eval.n_episodes={eval_episodes}", "--eval.batch_size=1", f"--policy.device={device}",
         f"--output_dir={eval_dir}",
     ])  # fmt: skip
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    return json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+
+
+def train_and_eval(name: str, eval_episodes: int, **train_kwargs) -> dict:
+    """lerobot-train one class_knn run into `out/name` (`train`'s arguments), then lerobot-eval its last checkpoint."""
+    checkpoint = train(name, **train_kwargs) / "last" / "pretrained_model"
+    out, preset, device = train_kwargs["out"], train_kwargs["preset"], train_kwargs["device"]
+    overall = evaluate(checkpoint, out / f"{name}_eval", preset, eval_episodes, device)
     heldout = checkpoint / "heldout_retrieval.json"
     return {
         "checkpoint": str(checkpoint),

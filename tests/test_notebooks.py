@@ -88,7 +88,13 @@ def _execute(name: str, out_dir: Path) -> object:
     nb = nbformat.read(EXAMPLES / name, as_version=4)
     params = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
     assert params and "FULL_SCALE = False" in params[0].source, "first code cell holds the parameters"
-    env = {"CLASS_NOTEBOOK_OUT": str(out_dir), "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+    # CLASS_NOTEBOOK_TINY: the notebooks' smoke size (their committed outputs come from the default size)
+    env = {
+        "CLASS_NOTEBOOK_OUT": str(out_dir),
+        "HF_HUB_OFFLINE": "1",
+        "MUJOCO_GL": "egl",
+        "CLASS_NOTEBOOK_TINY": "1",
+    }
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the kernel inherits the environment
     try:
