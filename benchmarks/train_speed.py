@@ -53,6 +53,7 @@ class Setting:
     quality_seeds: tuple[int, ...]
     eval_frames: int
     keypoints: int = 32
+    device: str = "cpu"  # --device cuda: the same steps on the GPU (the CPU runs are unchanged)
 
 
 FULL = Setting(96, 64, 12, 250, 128, 2, 8, 150, (0, 1), 512)
@@ -172,7 +173,7 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
     bf16, channels_last, batched = VARIANTS[variant]
     features = dataset_to_policy_features(meta.features)
     cfg = ClassKnnConfig(
-        device="cpu",
+        device=setting.device,
         pretrained_backbone_weights=None,  # offline here; the architecture (and cost) is the same
         pair_quantile=0.015,
         resize_shape=(resize, resize) if resize else None,
@@ -184,6 +185,8 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
     cfg.input_features = {k: f for k, f in features.items() if k not in cfg.output_features}
     torch.manual_seed(seed)
     policy = ClassKnnPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta)
+    if setting.device != "cpu":
+        policy.to(setting.device)
     if not batched:
         policy.encoder.augment.random_crop = loop_random_crop(policy.encoder.augment)
     policy.train()
@@ -228,7 +231,8 @@ def make_step(policy, optimizer, scheduler):
     from lerobot.scripts.lerobot_train import update_policy
     from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
-    accelerator = Accelerator(cpu=True, mixed_precision="no")
+    on_cpu = next(policy.parameters()).device.type == "cpu"
+    accelerator = Accelerator(cpu=on_cpu, mixed_precision="no")
     metrics = {k: AverageMeter(k, ":.3f") for k in ("loss", "grad_norm", "lr", "update_s")}
     tracker = MetricsTracker(1, 1, 1, metrics)
     clip = policy.config.optimizer_grad_clip_norm
@@ -240,6 +244,12 @@ def make_step(policy, optimizer, scheduler):
     return step
 
 
+def synchronize(device: str) -> None:
+    """Wait for queued GPU work, so that wall-clock timings cover it (no-op on the CPU)."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
 def time_variant(meta, frames: Frames, setting: Setting, variant: str, resize: int | None) -> dict:
     policy, optimizer, scheduler, pre = build(meta, setting, variant, resize, seed=0)
     batches = Batches(frames, pre, setting.batch_size, seed=1)
@@ -248,10 +258,12 @@ def time_variant(meta, frames: Frames, setting: Setting, variant: str, resize: i
     for b in prepared[: setting.warmup]:
         step(b)
     parts = StepParts(policy)
+    synchronize(setting.device)
     t0, c0 = time.perf_counter(), time.process_time()
     positives = []
     for b in prepared[setting.warmup :]:
         positives.append(step(b)["positives_per_anchor"])
+    synchronize(setting.device)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     parts.restore()
     n = setting.steps * setting.batch_size
@@ -273,7 +285,7 @@ def nn_positive_rate(policy, batches: Batches, rows: torch.Tensor) -> tuple[floa
     policy.eval()
     z = torch.cat([policy.acting_encoder(batches.take(r), augment=False) for r in rows.split(128)])
     policy.train()
-    z = F.normalize(z.float(), dim=-1)
+    z = F.normalize(z.float(), dim=-1).cpu()  # the pair weights below live on the CPU
     sim = (z @ z.T).fill_diagonal_(-2.0)
     w = torch.from_numpy(policy._lookup.weights(policy._frames.rows(batches.index[rows].numpy())))
     w.fill_diagonal_(0.0)
@@ -297,6 +309,13 @@ def quality_run(meta, frames: Frames, setting: Setting, variant: str, resize: in
 
 
 # ------------------------------------------------------------------------------------------------ main
+def device_note(device: str) -> str:
+    """', on <GPU name>' for CUDA runs; empty on the CPU (the CPU table reads as before)."""
+    if torch.device(device).type != "cuda":
+        return ""
+    return f", on {torch.cuda.get_device_name(torch.device(device))}"
+
+
 def run(setting: Setting, work: Path, threads: int) -> str:
     from lerobot.datasets import LeRobotDatasetMetadata
 
@@ -308,7 +327,7 @@ def run(setting: Setting, work: Path, threads: int) -> str:
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     frames = Frames(images, meta)
     logger.info("dataset: %d frames in %.1f s", len(images), time.perf_counter() - t0)
-    bf16_ok, why = bf16_autocast_support("cpu")
+    bf16_ok, why = bf16_autocast_support(setting.device)
     hw, preset = setting.image_hw, setting.preset_hw
     rows = []
     for label, resize in ((f"{hw}x{hw}", None), (f"{preset}x{preset} (preset)", preset)):
@@ -318,7 +337,8 @@ def run(setting: Setting, work: Path, threads: int) -> str:
     base_full = rows[0][2]
     lines = [
         f"class_knn training step, batch {setting.batch_size}, {threads} threads, torch {torch.__version__}, "
-        f"{platform.processor() or platform.machine()}; bf16 autocast: {'yes' if bf16_ok else 'no'} ({why}).",
+        f"{platform.processor() or platform.machine()}{device_note(setting.device)}; "
+        f"bf16 autocast: {'yes' if bf16_ok else 'no'} ({why}).",
         f"{setting.steps} timed steps after {setting.warmup} warm-up; ratios against today's code (baseline) "
         "timed in this run; on a shared machine the CPU-time columns (samples per CPU second, all threads) "
         "are the robust ones. 'lookup+loss+EMA' = share of the step's wall time in the pair lookup, the loss "
@@ -389,9 +409,15 @@ def main() -> None:
         "--quality-steps", type=int, help="pretraining steps of the fp32 vs bf16 runs (0: skip them)"
     )
     parser.add_argument("--out", type=Path, help="also write the table (markdown) here")
+    parser.add_argument(
+        "--device", default="cpu", help="cpu (default) or cuda[:k]: policy, batches and steps on that device"
+    )
     args = parser.parse_args()
+    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(f"--device {args.device}: CUDA is not available (torch {torch.__version__}).")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     setting = QUICK if args.quick else FULL
+    setting.device = args.device
     for name in ("batch_size", "steps", "quality_steps"):
         if getattr(args, name) is not None:
             setattr(setting, name, getattr(args, name))

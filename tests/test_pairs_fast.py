@@ -306,28 +306,34 @@ def test_pair_recall() -> None:
 
 
 def test_approximate_mode() -> None:
+    """ANN candidates (exact flat kNN below flat_max) + exact DTW: high recall, exact distances; candidates
+    covering all pairs give the exact set (more cases in test_pairs_approx.py)."""
     w = windows_of(400, 2, seed=13, lengths=(40, 120))
     n = len(w)
     m = num_positives(n, 0.025)
-    exact = numba_positive_pairs(w, m)
-    approx, stats = approximate_positive_pairs(w, m, candidate_factor=2.0, backend="numpy")
-    assert len(approx) == m and stats.n_candidates >= m and stats.reduction > 5
+    exact = aeon_positive_pairs(w, m, progress=False)
+    approx, stats = approximate_positive_pairs(w, m, {"candidate_factor": 2.0})
+    assert len(approx) == m and m <= stats["n_candidates"] < n * (n - 1) // 4  # < half the pairs, twice
     assert pair_recall(approx, exact) >= 0.95
+    assert stats["recall"] >= 0.95
     d = dtw_of_pairs(w, approx.i, approx.j)  # every returned distance is an exact DTW
     np.testing.assert_array_equal(approx.distance, d)
-    full, stats = approximate_positive_pairs(w, m, candidate_factor=n * (n - 1) / 2 / m, backend="numpy")
-    assert stats.n_candidates == n * (n - 1) // 2
+    full, stats = approximate_positive_pairs(w, m, {"min_candidates": n})
+    assert stats["n_candidates"] == n * (n - 1)  # every pair, from both ends
     assert_same(exact, full)
 
 
-def test_approximate_mode_faiss() -> None:
+def test_approximate_mode_ivf() -> None:
     pytest.importorskip("faiss")
-    w = windows_of(400, 3, seed=14, lengths=(40, 120))
-    m = num_positives(len(w), 0.025)
-    approx, stats = approximate_positive_pairs(w, m, backend="faiss")
-    assert stats.backend == "faiss" and len(approx) == m
-    assert pair_recall(approx, numba_positive_pairs(w, m)) >= 0.95
+    w = windows_of(1200, 3, seed=14, lengths=(40, 120))
+    m = num_positives(len(w), 0.02)
+    approx, stats = approximate_positive_pairs(w, m, {"index": "ivf", "nlist": 8, "nprobe": 8})
+    assert stats["backend"] == "faiss" and stats["index"] == "ivf" and len(approx) == m
+    exact = aeon_positive_pairs(w, m, progress=False)
+    assert pair_recall(approx, exact) >= 0.95
     np.testing.assert_array_equal(approx.distance, dtw_of_pairs(w, approx.i, approx.j))
+    hnsw, stats = approximate_positive_pairs(w, m, {"index": "hnsw", "hnsw_m": 16, "ef_search": 64})
+    assert stats["index"] == "hnsw" and pair_recall(hnsw, exact) >= 0.95
 
 
 # ---------------------------------------------------------------------------------------------- datatrove
@@ -345,3 +351,34 @@ def test_datatrove_local_launcher(tmp_path) -> None:
     assert_same(numba_positive_pairs(w, m), got)
     executor = run_slurm(path, tmp_path / "slurm", num_shards=5, partition="cpu", launch=False)
     assert executor.world_size == 5 and isinstance(executor.pipeline[0], PairShardStep)
+
+
+# ---------------------------------------------------------------------------------------------- exact engine
+
+
+def test_tile_pass_keeps_every_pair_under_t() -> None:
+    """The cascade (box tests per sub-block, first + last cell, envelope, 8-lane and one-by-one DP) keeps
+    exactly the pairs whose aeon DTW is <= t, for thresholds from very selective to loose."""
+    w = windows_of(700, 2, seed=33, lengths=(5, 120))
+    tiles = fast_module.FrameTiles(w)
+    assert tiles.regular.any() and not tiles.regular.all()  # both DP paths run
+    full = dtw_pairwise_distance(np.ascontiguousarray(w.transpose(0, 2, 1)))
+    iu, ju = np.triu_indices(len(w), k=1)
+    ref = full[iu, ju]
+    for t in np.quantile(ref, [0.001, 0.02, 0.2]):
+        d, i, j = fast_module.collect_pairs(tiles, float(t))
+        order = np.lexsort((j, i))
+        keep = ref <= t
+        np.testing.assert_array_equal(i[order], iu[keep])
+        np.testing.assert_array_equal(j[order], ju[keep])
+        np.testing.assert_allclose(d[order], ref[keep], rtol=1e-12, atol=1e-12)
+
+
+def test_numba_lanes_match_aeon_and_pairwise_bits() -> None:
+    """Several tiles and sub-blocks of sliding windows: same pairs as aeon, and every distance has the bits
+    of `dtw_of_pairs` (the DP lanes reproduce the one-pair DP exactly)."""
+    w = windows_of(900, 3, seed=31, lengths=(5, 150))
+    m = num_positives(len(w), 0.02)
+    got = numba_positive_pairs(w, m, sample_size=5_000)
+    assert_same(aeon_positive_pairs(w, m, progress=False), got)
+    np.testing.assert_array_equal(got.distance, dtw_of_pairs(w, got.i, got.j))

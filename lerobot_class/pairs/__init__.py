@@ -15,12 +15,14 @@ __all__ = [
     "action_windows",
     "check_actions",
     "find_positive_pairs",
+    "find_positive_pairs_with_stats",
     "num_positives",
     "soft_weights",
     "window_rows",
 ]
 
 ENGINES = ("aeon", "numba", "torch")  # all exact; "auto": torch on CUDA when available, else numba
+MODES = ("exact", "approximate")  # approximate: ANN candidates + exact DTW, see pairs/approximate.py
 
 
 def find_positive_pairs(
@@ -31,13 +33,51 @@ def find_positive_pairs(
     scale: np.ndarray | None = None,
     engine: str = "auto",
     progress: bool = False,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
 ) -> PositivePairs:
-    """Positives = exactly the floor(quantile * P) smallest-DTW of all P unordered pairs of distinct frames.
+    """Positives = the floor(quantile * P) smallest-DTW of all P unordered pairs of distinct frames.
 
     `actions` (N, A) are compared as given (normalise before calling); `scale` (A,) multiplies each
     dimension; each frame's window holds its next `horizon` actions, the episode's last action repeated
     past its end. DTW is aeon's: unconstrained, squared Euclidean point cost summed along the path.
+    mode="exact" (any `engine`) returns exactly those pairs; mode="approximate" (numba + FAISS, for 100k+
+    frames; `approximate_options` see `approximate.DEFAULT_OPTIONS`) returns exact distances of a set with
+    measured recall (`find_positive_pairs_with_stats` returns the measurements). For large N choose the
+    quantile per frame: `approximate.quantile_for(N, k)` gives ~k positives per frame.
     """
+    pairs, _ = find_positive_pairs_with_stats(
+        actions, episode_index, horizon, quantile, scale, engine, progress, mode, approximate_options
+    )
+    return pairs
+
+
+def find_positive_pairs_with_stats(
+    actions: np.ndarray,
+    episode_index: np.ndarray,
+    horizon: int = 16,
+    quantile: float = 0.025,
+    scale: np.ndarray | None = None,
+    engine: str = "auto",
+    progress: bool = False,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
+) -> tuple[PositivePairs, dict]:
+    """`find_positive_pairs` plus what the build measured ({"mode": "exact"} for exact builds; recall,
+    candidate counts, index parameters and timings for approximate ones)."""
+    if mode not in MODES:
+        raise ValueError(f"Unknown pair mode {mode!r}; valid: {list(MODES)}.")
+    if mode == "approximate":
+        from .approximate import WindowFrames, approximate_from_frames
+
+        if engine not in ("auto", "numba"):
+            raise ValueError(f"mode='approximate' runs on the numba engine, got engine={engine!r}.")
+        frames = WindowFrames.from_actions(actions, episode_index, horizon, scale)
+        m = num_positives(frames.n, quantile)
+        result = approximate_from_frames(frames, m, approximate_options, progress=progress)
+        return result.pairs, result.stats
+    if approximate_options:
+        raise ValueError("approximate_options only apply to mode='approximate'.")
     windows = action_windows(actions, episode_index, horizon, scale)
     m = num_positives(len(windows), quantile)
     if engine not in ("auto", *ENGINES):
@@ -46,14 +86,15 @@ def find_positive_pairs(
         import torch
 
         engine = "torch" if torch.cuda.is_available() else "numba"
+    stats = {"mode": "exact", "engine": engine}
     if engine == "numba":
         from .fast import numba_positive_pairs
 
-        return numba_positive_pairs(windows, m, progress=progress)
+        return numba_positive_pairs(windows, m, progress=progress), stats
     if engine == "torch":
         from .torch_dtw import torch_positive_pairs
 
-        return torch_positive_pairs(windows, m, progress=progress)
+        return torch_positive_pairs(windows, m, progress=progress), stats
     from .reference import aeon_positive_pairs
 
-    return aeon_positive_pairs(windows, m, progress=progress)
+    return aeon_positive_pairs(windows, m, progress=progress), stats

@@ -4,6 +4,8 @@ Each datatrove task of rank r runs `build_shard` for shard r of world_size, read
 .npy file (memory-mapped), so shards can run anywhere that sees the file and the output directory. The
 global bound t_hi is planned once by the launcher and passed to every task; `merge_shards` then gives
 exactly the single-machine result. datatrove is optional: `pip install lerobot_policy_class[distributed]`.
+`mode="approximate"` (with `approximate_options`) runs approximate shards (see `shards`), still with one
+agreed t_hi, and equals one approximate build.
 
 Like LeRobot's `examples/port_datasets` scripts: one PipelineStep subclass, and helpers that build a
 LocalPipelineExecutor or SlurmPipelineExecutor around it.
@@ -20,7 +22,13 @@ import numpy as np
 
 from .fast import plan
 from .selection import PositivePairs, num_positives
-from .shards import InsufficientPairsError, build_shard, merge_shards, windows_digest
+from .shards import (
+    InsufficientPairsError,
+    approximate_bounds,
+    build_shard,
+    merge_shards_with_stats,
+    windows_digest,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -55,8 +63,12 @@ def _make_step_class() -> type:
             t_hi: float,
             settings_fingerprint: str = "",
             n_threads: int | None = None,
+            mode: str = "exact",
+            approximate_options: dict | None = None,
         ) -> None:
             super().__init__()
+            self.mode = mode
+            self.approximate_options = dict(approximate_options or {})
             self.windows_path = str(windows_path)
             self.out_dir = str(out_dir)
             self.m = int(m)
@@ -76,6 +88,8 @@ def _make_step_class() -> type:
                     self.out_dir,
                     settings_fingerprint=self.settings_fingerprint,
                     n_threads=self.n_threads,
+                    mode=self.mode,
+                    approximate_options=self.approximate_options,
                 )
             self.stat_update("shards")
 
@@ -94,10 +108,19 @@ def __getattr__(name: str) -> Any:
 
 
 def _plan(
-    windows_path: str | Path, m: int | None, quantile: float, seed: int
+    windows_path: str | Path,
+    m: int | None,
+    quantile: float,
+    seed: int,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
 ) -> tuple[int, list[float], int]:
     windows = np.load(windows_path, mmap_mode="r")
     m = m or num_positives(len(windows), quantile)
+    if mode == "approximate":
+        return m, list(approximate_bounds(np.asarray(windows), m, approximate_options)), len(windows)
+    if mode != "exact":
+        raise ValueError(f"Unknown pair mode {mode!r}; valid: ['exact', 'approximate'].")
     return m, list(plan(np.asarray(windows), m, seed=seed).bounds()), len(windows)
 
 
@@ -116,23 +139,48 @@ def run_local(
     logging_dir: str | Path | None = None,
     seed: int = 0,
     n_threads: int | None = None,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
 ) -> PositivePairs:
     """Build all shards with a LocalPipelineExecutor (`workers` processes), merge and return the positives.
 
     `m` defaults to num_positives(N, quantile). Valid shards already in `out_dir` are reused. If the planned
     t_hi proves too small, the shards are rebuilt with the next larger bound (never approximated).
     """
+    return run_local_with_stats(
+        windows_path, out_dir, num_shards, workers, m, quantile, settings_fingerprint, logging_dir, seed,
+        n_threads, mode, approximate_options,
+    )[0]  # fmt: skip
+
+
+def run_local_with_stats(
+    windows_path: str | Path,
+    out_dir: str | Path,
+    num_shards: int,
+    workers: int,
+    m: int | None = None,
+    quantile: float = 0.025,
+    settings_fingerprint: str | None = None,
+    logging_dir: str | Path | None = None,
+    seed: int = 0,
+    n_threads: int | None = None,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
+) -> tuple[PositivePairs, dict]:
+    """`run_local` plus the merged shards' counters (and, in approximate mode, the measured recall)."""
     _require_datatrove()
     from datatrove.executor import LocalPipelineExecutor  # noqa: PLC0415
 
     step_cls = _make_step_class()
-    m, bounds, _ = _plan(windows_path, m, quantile, seed)
+    m, bounds, _ = _plan(windows_path, m, quantile, seed, mode, approximate_options)
     fingerprint = _default_fingerprint(windows_path) if settings_fingerprint is None else settings_fingerprint
     n_threads = n_threads or max(1, (os.cpu_count() or 1) // max(1, workers))
     logging_dir = Path(logging_dir or Path(out_dir) / "logs")
     for t_hi in bounds:
         executor = LocalPipelineExecutor(
-            pipeline=[step_cls(windows_path, out_dir, m, t_hi, fingerprint, n_threads)],
+            pipeline=[
+                step_cls(windows_path, out_dir, m, t_hi, fingerprint, n_threads, mode, approximate_options)
+            ],
             tasks=num_shards,
             workers=workers,
             logging_dir=str(logging_dir),
@@ -140,7 +188,8 @@ def run_local(
         )
         executor.run()
         try:
-            return merge_shards(out_dir, fingerprint)
+            windows = np.load(windows_path, mmap_mode="r") if mode == "approximate" else None
+            return merge_shards_with_stats(out_dir, fingerprint, windows)
         except InsufficientPairsError as err:
             logger.warning("%s Rebuilding with a larger bound.", err)
     raise AssertionError("unreachable: the last bound is inf")
@@ -162,6 +211,8 @@ def run_slurm(
     workers: int = -1,
     seed: int = 0,
     launch: bool = True,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
     **executor_kwargs: Any,
 ) -> Any:
     """Submit one Slurm array task per shard (SlurmPipelineExecutor); returns the executor.
@@ -169,16 +220,21 @@ def run_slurm(
     The shards land in `out_dir`; once the jobs are done, `merge_shards(out_dir, fingerprint)` gives the
     positives (the fingerprint defaults to "windows-sha256=<digest of the windows file>"). `launch=False`
     only builds the executor. Extra keyword arguments go to SlurmPipelineExecutor (qos, venv_path, ...).
+    `mode="approximate"`: approximate shards (merge with `merge_shards_with_stats(..., windows)` for recall).
     """
     _require_datatrove()
     from datatrove.executor.slurm import SlurmPipelineExecutor  # noqa: PLC0415
 
     step_cls = _make_step_class()
-    m, bounds, n = _plan(windows_path, m, quantile, seed)
+    m, bounds, n = _plan(windows_path, m, quantile, seed, mode, approximate_options)
     fingerprint = _default_fingerprint(windows_path) if settings_fingerprint is None else settings_fingerprint
     logger.info("Slurm pair build: %d frames, m=%d, t_hi=%.6g, %d shards", n, m, bounds[0], num_shards)
     executor = SlurmPipelineExecutor(
-        pipeline=[step_cls(windows_path, out_dir, m, bounds[0], fingerprint, cpus_per_task)],
+        pipeline=[
+            step_cls(
+                windows_path, out_dir, m, bounds[0], fingerprint, cpus_per_task, mode, approximate_options
+            )
+        ],
         tasks=num_shards,
         workers=workers,
         time=time,

@@ -7,13 +7,21 @@ Why it is fast, and why it stays exact:
   computed once, in float64 by direct differences (the same operation order as the sampled distances, so a
   pair's distance does not depend on where it is computed), then shared by all pairs of the tile.
 * A global upper bound ``t_hi`` of the m-th smallest distance comes from a deterministic random sample of
-  pairs. Pairs are then rejected by lower bounds: first + last cell (on every warping path; exact in
-  floating point), the envelope bound (each row of a path costs at least the distance of x_p to y's
-  bounding box, LB_Keogh without a band), and a DP abandoned once its row minimum plus the envelope of the
-  remaining rows exceeds ``t_hi``. Bounds derived in real arithmetic only prune with a 1e-12 relative
-  margin, far above float64 rounding of 16-step sums. Every pair with ``d <= t_hi`` is kept; if fewer than m
-  are, ``t_hi`` is raised and the pass redone, never approximated. The m smallest survivors, ties broken by
-  (distance, i, j), are the answer.
+  pairs. Pairs are then rejected by lower bounds, cheapest and widest first. Per sub-block of SUB_BLOCK
+  candidates: an anchor whose frames' squared distances to the sub-block's bounding box sum above ``t_hi``
+  skips the whole sub-block, then so does a candidate whose frames are that far from the box of the
+  remaining anchors (every warping path visits every row and every column); 85-90 % of the sub-blocks of
+  smooth data go no further, and the cost tile is only computed for the rest. Per pair: first + last cell
+  (on every path; exact in floating point), the envelope bound (each row of a path costs at least the
+  distance of x_p to y's bounding box, LB_Keogh without a band), and a DP abandoned once its row minimum
+  plus the envelope of the remaining rows exceeds ``t_hi``. Bounds derived in real arithmetic only prune
+  with a 1e-12 relative margin, far above float64 rounding of 16-step sums. Every pair with ``d <= t_hi``
+  is kept; if fewer than m are, ``t_hi`` is raised and the pass redone, never approximated. The m smallest
+  survivors, ties broken by (distance, i, j), are the answer.
+* The DP, most of the time, runs LANES = 8 pairs side by side: one anchor against 8 consecutive sliding
+  windows, whose cell costs are 8 adjacent entries of the cost tile. Each lane is the one-pair recurrence in
+  the same operation order (same bits as `_pair_dp` and the sampled distances); the eight independent
+  add/min chains overlap instead of waiting on one chain's latency.
 * Memory is O(tiles in flight + survivors), never N x N.
 """
 
@@ -38,6 +46,9 @@ CANDIDATE_BLOCK = 2048  # candidates per tile
 SAMPLE_PAIRS = 200_000  # pairs sampled to plan the threshold (fewer for small N, see `default_sample_size`)
 SAMPLE_Z = 5.0  # safety margin of the planned rank, in binomial standard deviations
 SAFETY = 1.0 - 1e-12  # real-arithmetic bounds prune only when beyond float rounding (~1e-14 relative)
+SUB_BLOCK = 32  # candidates per box test inside a tile
+LANES = 8  # pairs per interleaved DP
+CHECK_EVERY = 4  # rows between the lanes' abandoning tests
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -95,7 +106,7 @@ def _pair_dp(
     """DTW of one pair from its cell costs dm[ri[p] * ncol + rj[q]], abandoned (inf) once it must exceed t.
 
     Same recurrence as aeon (cost + min of the three predecessors). After row p every path still pays at
-    least rest[p + 1] (a lower bound of the rows below, see `_envelope_tile`), and path prefix sums never
+    least rest[p + 1] (a lower bound of the rows below, see `_box_gaps`), and path prefix sums never
     decrease, so (row minimum + rest[p + 1]) * SAFETY > t proves d > t. Flat storage and unsigned indices
     keep the inner loop free of wraparound checks.
     """
@@ -125,30 +136,28 @@ def _pair_dp(
 
 
 @njit(cache=True, inline="always")
-def _cost_tile(ft: np.ndarray, fa: int, fb: int, fc: int, fd: int) -> np.ndarray:
-    """Flat dm[x * (fd - fc) + y] = squared distance of frames fa + x and fc + y, channels summed in order."""
+def _cost_tile_into(ft: np.ndarray, fa: int, fb: int, fc: int, fd: int, dm: np.ndarray) -> None:
+    """dm[x * (fd - fc) + y] = squared distance of frames fa + x and fc + y, channels summed in order."""
     n_ch = ft.shape[0]
     ncol = fd - fc
-    dm = np.empty((fb - fa) * ncol)
     for x in range(fb - fa):
         row = dm[x * ncol : (x + 1) * ncol]
         v = ft[0, fa + x]
         col = ft[0, fc:fd]
-        for y in range(fd - fc):
+        for y in range(ncol):
             diff = v - col[y]
             row[y] = diff * diff
         for c in range(1, n_ch):
             v = ft[c, fa + x]
             col = ft[c, fc:fd]
-            for y in range(fd - fc):
+            for y in range(ncol):
                 diff = v - col[y]
                 row[y] += diff * diff
-    return dm
 
 
 @njit(cache=True, inline="always")
 def _cost_tile_cols(ft: np.ndarray, fa: int, fb: int, cols: np.ndarray) -> np.ndarray:
-    """`_cost_tile` against an explicit list of column frames (same operation order, so same bits)."""
+    """`_cost_tile_into` against an explicit list of column frames (same operation order, so same bits)."""
     n_ch = ft.shape[0]
     ncol = cols.shape[0]
     dm = np.empty((fb - fa) * ncol)
@@ -167,94 +176,290 @@ def _cost_tile_cols(ft: np.ndarray, fa: int, fb: int, cols: np.ndarray) -> np.nd
 
 
 @njit(cache=True, inline="always")
-def _envelope_tile(ft: np.ndarray, fa: int, fb: int, lo: np.ndarray, hi: np.ndarray, jlo: int, c1: int):
-    """env[j - jlo, x] = squared distance of frame fa + x to the bounding box of window j (LB_Keogh term).
+def _box_gaps(ft: np.ndarray, f0: int, f1: int, low: np.ndarray, high: np.ndarray, out: np.ndarray) -> None:
+    """out[x] = squared distance of frame f0 + x to the box [low, high] (0 inside).
 
-    Any cell (p, q) costs at least the distance of x_p to y's box, and every path visits each row, so
-    sum_p env[j, frame of x_p] <= DTW (in real arithmetic; it is compared with the SAFETY margin).
+    Every cell of a row p of a pair costs at least the gap of x_p to any box holding all of y's points,
+    and every warping path visits each row (and each column), so sums of gaps over a window's frames are
+    lower bounds of its DTW to every window inside the box (in real arithmetic; compared with SAFETY).
     """
     n_ch = ft.shape[0]
-    env = np.zeros((c1 - jlo, fb - fa))
-    for jl in range(c1 - jlo):
-        row = env[jl]
-        for c in range(n_ch):
-            low = lo[jlo + jl, c]
-            high = hi[jlo + jl, c]
-            col = ft[c, fa:fb]
-            for x in range(fb - fa):
-                v = col[x]
-                g = low - v
-                g2 = v - high
-                if g2 > g:
-                    g = g2
-                if g < 0.0:
-                    g = 0.0
-                row[x] += g * g
-    return env
+    for x in range(f1 - f0):
+        out[x] = 0.0
+    for c in range(n_ch):
+        lo_c = low[c]
+        hi_c = high[c]
+        col = ft[c, f0:f1]
+        for x in range(f1 - f0):
+            v = col[x]
+            g = lo_c - v
+            g2 = v - hi_c
+            if g2 > g:
+                g = g2
+            if g < 0.0:
+                g = 0.0
+            out[x] += g * g
 
 
-@njit(cache=True, parallel=True)
-def _tile_pass(lo, hi, ft, r, items, t, cap, out_i, out_j, out_d, counts):
-    """All pairs with d <= t of each item (anchor rows [a0, a1) x candidates [c0, c1), j > i).
+@njit(cache=True, inline="always")
+def _window_sum(gaps: np.ndarray, r: np.ndarray, i: int, f0: int) -> float:
+    """Sum of gaps[frame - f0] over the frames of window i."""
+    total = 0.0
+    for p in range(r.shape[1]):
+        total += gaps[r[i, p] - f0]
+    return total
 
-    Item k writes at most `cap` pairs at out[k * cap:]; counts[k] is always the true count, so an item that
-    overflowed is rerun with a larger cap. Cascade per pair: first + last cell (exact in floats), envelope
-    bound, then the DP abandoned by row minimum + envelope of the remaining rows.
+
+# Eight DP lanes as tuples: LLVM keeps them in registers, and the eight independent add/min chains overlap
+# (the scalar DP is bound by the latency of one chain). LANES must stay 8 to match these helpers.
+@njit(cache=True)
+def _load8(a: np.ndarray, i: np.uint64):
+    u = np.uint64
+    return (a[i], a[i + u(1)], a[i + u(2)], a[i + u(3)], a[i + u(4)], a[i + u(5)], a[i + u(6)], a[i + u(7)])
+
+
+@njit(cache=True)
+def _store8(a: np.ndarray, i: np.uint64, v) -> None:
+    u = np.uint64
+    a[i], a[i + u(1)], a[i + u(2)], a[i + u(3)] = v[0], v[1], v[2], v[3]
+    a[i + u(4)], a[i + u(5)], a[i + u(6)], a[i + u(7)] = v[4], v[5], v[6], v[7]
+
+
+@njit(cache=True)
+def _min1(a: float, b: float) -> float:
+    return a if a < b else b
+
+
+@njit(cache=True)
+def _min8(a, b):
+    return (
+        _min1(a[0], b[0]), _min1(a[1], b[1]), _min1(a[2], b[2]), _min1(a[3], b[3]),
+        _min1(a[4], b[4]), _min1(a[5], b[5]), _min1(a[6], b[6]), _min1(a[7], b[7]),
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def _add8(a, b):
+    return (
+        a[0] + b[0],
+        a[1] + b[1],
+        a[2] + b[2],
+        a[3] + b[3],
+        a[4] + b[4],
+        a[5] + b[5],
+        a[6] + b[6],
+        a[7] + b[7],
+    )
+
+
+@njit(cache=True)
+def _dp_lanes(dm, ncol, ri, col0, t, rest, prev, cur, alive, out):
+    """`_pair_dp` of LANES pairs at once: one anchor against LANES consecutive sliding windows.
+
+    Lane x's cell (p, q) costs dm[ri[p] * ncol + col0 + q + x], so a row of all lanes is one contiguous
+    stretch. Per lane it is `_pair_dp`'s recurrence in the same operation order (the same bits). A lane is
+    abandoned (inf) by `_pair_dp`'s test (row minimum + envelope of the rows below, so only when d > t),
+    made every CHECK_EVERY rows: the row minimum costs a quarter of the inner loop, and 60 % of the pairs
+    that reach the DP are kept anyway. Lanes with alive[x] False start abandoned; stops once all are.
     """
-    h = r.shape[1]
-    for k in prange(items.shape[0]):
-        a0, a1, c0, c1 = items[k, 0], items[k, 1], items[k, 2], items[k, 3]
-        jlo = max(c0, a0 + 1)
-        counts[k] = 0
-        if jlo >= c1:
+    h = ri.shape[0]
+    lanes = np.uint64(LANES)
+    r0 = ri[0] * ncol + col0
+    acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for q in range(h):
+        acc = _add8(_load8(dm, r0 + np.uint64(q)), acc)
+        _store8(prev, np.uint64(q) * lanes, acc)
+    for p in range(1, h):
+        rp = ri[p] * ncol + col0
+        a = _load8(prev, np.uint64(0))
+        v = _add8(_load8(dm, rp), a)
+        _store8(cur, np.uint64(0), v)
+        if p % CHECK_EVERY != 0 or p == h - 1:  # no abandoning test after this row: no row minimum
+            for q in range(1, h):
+                o = np.uint64(q) * lanes
+                b = _load8(prev, o)
+                v = _add8(_load8(dm, rp + np.uint64(q)), _min8(_min8(a, b), v))
+                _store8(cur, o, v)
+                a = b
+            prev, cur = cur, prev
             continue
-        fa = r[a0, 0]
-        fb = r[a1 - 1, h - 1] + 1
-        fc = r[jlo, 0]
-        fd = r[c1 - 1, h - 1] + 1
-        dm = _cost_tile(ft, fa, fb, fc, fd)
+        row_min = v
+        for q in range(1, h):
+            o = np.uint64(q) * lanes
+            b = _load8(prev, o)
+            v = _add8(_load8(dm, rp + np.uint64(q)), _min8(_min8(a, b), v))
+            _store8(cur, o, v)
+            row_min = _min8(row_min, v)
+            a = b
+        if p < h - 1:
+            n_alive = 0
+            for x in range(LANES):
+                if alive[x] and (row_min[x] + rest[x, p + 1]) * SAFETY > t:
+                    alive[x] = False
+                n_alive += alive[x]
+            if n_alive == 0:
+                break
+        prev, cur = cur, prev
+    last = np.uint64(h - 1) * lanes
+    for x in range(LANES):
+        out[x] = prev[last + np.uint64(x)] if alive[x] else np.inf
+
+
+@njit(cache=True)
+def _tile_item(lo, hi, ft, r, regular, items, k, t, cap, out_i, out_j, out_d, counts):
+    """Item k of `_tile_pass`. A plain function: with this body inline in the prange loop, numba 0.63's
+    parfor passes miscompiled it (pairs silently lost), so they must not see its loops."""
+    h = r.shape[1]
+    n_ch = ft.shape[0]
+    S = SUB_BLOCK
+    a0, a1, c0, c1 = items[k, 0], items[k, 1], items[k, 2], items[k, 3]
+    jlo = max(c0, a0 + 1)
+    counts[k] = 0
+    if jlo >= c1:
+        return
+    fa = r[a0, 0]
+    fb = r[a1 - 1, h - 1] + 1
+    max_cols = 1
+    for s0 in range(jlo, c1, S):
+        max_cols = max(max_cols, r[min(s0 + S, c1) - 1, h - 1] + 1 - r[s0, 0])
+    dm = np.empty((fb - fa) * max_cols)
+    env = np.empty(S * (fb - fa))
+    gap_a = np.empty(fb - fa)
+    gap_c = np.empty(max_cols)
+    alive_a = np.empty(a1 - a0, np.int64)
+    alive_c = np.empty(S, np.bool_)
+    blo = np.empty(n_ch)
+    bhi = np.empty(n_ch)
+    prev = np.empty(h * LANES)
+    cur = np.empty(h * LANES)
+    rest = np.zeros((LANES, h + 1))
+    lane_ok = np.empty(LANES, np.bool_)
+    lane_d = np.empty(LANES)
+    ri = np.empty(h, np.uint64)
+    rj = np.empty(h, np.uint64)
+    base = k * cap
+    cnt = 0
+    for s0 in range(jlo, c1, S):
+        s1 = min(s0 + S, c1)
+        i_end = min(a1, s1 - 1)  # anchors with a candidate j > i in the sub-block
+        fc = r[s0, 0]
+        fd = r[s1 - 1, h - 1] + 1
+        for c in range(n_ch):
+            blo[c] = lo[s0, c]
+            bhi[c] = hi[s0, c]
+        for j in range(s0 + 1, s1):
+            for c in range(n_ch):
+                blo[c] = min(blo[c], lo[j, c])
+                bhi[c] = max(bhi[c], hi[j, c])
+        _box_gaps(ft, fa, r[i_end - 1, h - 1] + 1, blo, bhi, gap_a)
+        na = 0
+        for i in range(a0, i_end):
+            if _window_sum(gap_a, r, i, fa) * SAFETY <= t:
+                alive_a[na] = i
+                na += 1
+        if na == 0:
+            continue
+        for c in range(n_ch):
+            blo[c] = lo[alive_a[0], c]
+            bhi[c] = hi[alive_a[0], c]
+        for x in range(1, na):
+            for c in range(n_ch):
+                blo[c] = min(blo[c], lo[alive_a[x], c])
+                bhi[c] = max(bhi[c], hi[alive_a[x], c])
+        _box_gaps(ft, fc, fd, blo, bhi, gap_c)
+        ra = r[alive_a[0], 0]
+        rb = r[alive_a[na - 1], h - 1] + 1
+        nrow = rb - ra
+        nc = 0
+        for j in range(s0, s1):
+            ok = False
+            if j > alive_a[0]:
+                ok = _window_sum(gap_c, r, j, fc) * SAFETY <= t
+            alive_c[j - s0] = ok
+            if ok:
+                nc += 1
+                _box_gaps(ft, ra, rb, lo[j], hi[j], env[(j - s0) * nrow : (j - s0 + 1) * nrow])
+        if nc == 0:
+            continue
         ncol = np.uint64(fd - fc)
-        env = _envelope_tile(ft, fa, fb, lo, hi, jlo, c1)
-        prev = np.empty(h)
-        cur = np.empty(h)
-        rest = np.empty(h + 1)
-        rest[h] = 0.0
-        ri = np.empty(h, np.uint64)
-        rj = np.empty(h, np.uint64)
-        base = k * cap
-        cnt = 0
-        for i in range(a0, a1):
+        _cost_tile_into(ft, ra, rb, fc, fd, dm)
+        for ai in range(na):
+            i = alive_a[ai]
             for s in range(h):
-                ri[s] = r[i, s] - fa
+                ri[s] = r[i, s] - ra
             ri0 = ri[0] * ncol
             ril = ri[h - 1] * ncol
-            for j in range(max(jlo, i + 1), c1):
-                c00 = dm[ri0 + np.uint64(r[j, 0] - fc)]
-                if h == 1:
-                    d = c00
-                else:
+            for g0 in range(s0, s1, LANES):
+                g1 = min(g0 + LANES, s1)
+                if g1 <= i + 1:
+                    continue
+                n_pass = 0
+                for x in range(LANES):
+                    lane_ok[x] = False
+                for j in range(max(g0, i + 1), g1):
+                    if not alive_c[j - s0]:
+                        continue
+                    c00 = dm[ri0 + np.uint64(r[j, 0] - fc)]
+                    if h == 1:
+                        if c00 <= t:
+                            if cnt < cap:
+                                out_i[base + cnt] = i
+                                out_j[base + cnt] = j
+                                out_d[base + cnt] = c00
+                            cnt += 1
+                        continue
                     if c00 + dm[ril + np.uint64(r[j, h - 1] - fc)] > t:
                         continue
-                    erow = env[j - jlo]
+                    erow = env[(j - s0) * nrow : (j - s0 + 1) * nrow]
                     total = 0.0
                     for p in range(h):
                         total += erow[ri[p]]
                     if total * SAFETY > t:
                         continue
+                    lane = j - g0
                     total = 0.0
                     for p in range(h - 1, -1, -1):
                         total += erow[ri[p]]
-                        rest[p] = total
-                    for s in range(h):
-                        rj[s] = r[j, s] - fc
-                    d = _pair_dp(dm, ncol, ri, rj, t, rest, prev, cur)
-                if d <= t:
-                    if cnt < cap:
-                        out_i[base + cnt] = i
-                        out_j[base + cnt] = j
-                        out_d[base + cnt] = d
-                    cnt += 1
-        counts[k] = cnt
+                        rest[lane, p] = total
+                    lane_ok[lane] = True
+                    n_pass += 1
+                if n_pass == 0:
+                    continue
+                if g1 - g0 == LANES and regular[g0]:
+                    col0 = np.uint64(r[g0, 0] - fc)
+                    _dp_lanes(dm, ncol, ri, col0, t, rest, prev, cur, lane_ok, lane_d)
+                else:
+                    for x in range(g1 - g0):
+                        lane_d[x] = np.inf
+                        if lane_ok[x]:
+                            for s in range(h):
+                                rj[s] = r[g0 + x, s] - fc
+                            lane_d[x] = _pair_dp(dm, ncol, ri, rj, t, rest[x], prev, cur)
+                for x in range(g1 - g0):
+                    d = lane_d[x]
+                    if lane_ok[x] and d <= t:
+                        if cnt < cap:
+                            out_i[base + cnt] = i
+                            out_j[base + cnt] = g0 + x
+                            out_d[base + cnt] = d
+                        cnt += 1
+    counts[k] = cnt
+
+
+@njit(cache=True, parallel=True)
+def _tile_pass(lo, hi, ft, r, regular, items, t, cap, out_i, out_j, out_d, counts):
+    """All pairs with d <= t of each item (anchor rows [a0, a1) x candidates [c0, c1), j > i).
+
+    Item k writes at most `cap` pairs at out[k * cap:]; counts[k] is always the true count, so an item that
+    overflowed is rerun with a larger cap. The candidates are taken SUB_BLOCK at a time; per sub-block,
+    anchors whose frames' gaps to the sub-block's box exceed t drop out, then candidates whose frames' gaps
+    to the box of the remaining anchors do, and only then are the cost tile and the per-window envelope
+    gaps computed, for the rows and windows still alive. Per pair: first + last cell (exact in floats), the
+    envelope bound, then the DP (abandoned by row minimum + envelope of the remaining rows): LANES
+    consecutive candidates at once where `regular` says they slide by one frame, one by one otherwise.
+    """
+    for k in prange(items.shape[0]):
+        _tile_item(lo, hi, ft, r, regular, items, k, t, cap, out_i, out_j, out_d, counts)
 
 
 @njit(cache=True, inline="always")
@@ -612,6 +817,7 @@ class FrameTiles:
         self.n, self.h, _ = w.shape
         self.r, src = _frame_index(w)
         self.ft = np.ascontiguousarray(w.reshape(-1, w.shape[2])[src].T)
+        self.regular = _regular_runs(self.r, LANES)
         per_window = max(1.0, self.ft.shape[1] / self.n)  # ~1 for sliding windows, H otherwise
         self.anchor_block = max(4, int(ANCHOR_BLOCK / per_window))
         self.candidate_block = max(64, int(CANDIDATE_BLOCK / per_window))
@@ -625,6 +831,25 @@ class FrameTiles:
             for c0 in range(a0, self.n, self.candidate_block):
                 out.append((a0, a1, c0, min(c0 + self.candidate_block, self.n)))
         return np.array(out, dtype=np.int64).reshape(-1, 4)
+
+
+def _regular_runs(r: np.ndarray, lanes: int) -> np.ndarray:
+    """regular[j]: windows j .. j + lanes - 1 all exist and window j + x has frames r[j, 0] + x + (0 .. H-1).
+
+    Such a run of candidates reads each DP row of every lane from one contiguous stretch of the cost tile.
+    """
+    n, h = r.shape
+    window_ok = (r == r[:, :1] + np.arange(h)).all(axis=1)
+    step_ok = np.zeros(n, bool)
+    step_ok[:-1] = r[1:, 0] == r[:-1, 0] + 1
+    # run j is regular iff window_ok on [j, j + lanes) and step_ok on [j, j + lanes - 1)
+    bad_w = np.concatenate([[0], np.cumsum(~window_ok)])
+    bad_s = np.concatenate([[0], np.cumsum(~step_ok)])
+    j = np.arange(n)
+    end = np.minimum(j + lanes, n)
+    ok = (j + lanes <= n) & (bad_w[end] == bad_w[j])
+    ok &= bad_s[np.minimum(j + lanes - 1, n)] == bad_s[j]
+    return np.ascontiguousarray(ok)
 
 
 def _item_pairs(items: np.ndarray) -> np.ndarray:
@@ -688,7 +913,20 @@ def _run_items(tiles: FrameTiles, items: np.ndarray, t: float, cap: int):
     out_d = np.empty(k * cap, np.float64)
     counts = np.zeros(k, np.int64)
     with numba.parallel_chunksize(1):
-        _tile_pass(tiles.lo, tiles.hi, tiles.ft, tiles.r, items, float(t), cap, out_i, out_j, out_d, counts)
+        _tile_pass(
+            tiles.lo,
+            tiles.hi,
+            tiles.ft,
+            tiles.r,
+            tiles.regular,
+            items,
+            float(t),
+            cap,
+            out_i,
+            out_j,
+            out_d,
+            counts,
+        )
     return out_d.reshape(k, cap), out_i.reshape(k, cap), out_j.reshape(k, cap), counts
 
 

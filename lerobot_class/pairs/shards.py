@@ -1,10 +1,17 @@
-"""Sharded exact pair build: independent shards of anchor rows, merged into exactly the single-build result.
+"""Sharded pair build: independent shards of anchor rows, merged into exactly the single-build result.
 
 All shards share one global upper bound t_hi (`plan_threshold`, deterministic). Shard k of n holds a
 contiguous range of anchor rows i (balanced by pair count) against all j > i and stores every pair with
 DTW <= t_hi. If the union holds at least m pairs, its m smallest by (distance, i, j) are exactly the
 single-build positives, because every pair outside the union is above t_hi. Shard files are written
 atomically with a checksum, so a crashed or corrupt shard is rebuilt and a valid one skipped (resume).
+
+mode="approximate" (see `approximate`): shard k holds anchors [k N / n, (k + 1) N / n) and stores its
+anchors' ANN-candidate pairs with DTW <= t_hi (each shard indexes all N windows; candidate lists depend
+on the anchor and t_hi only; a shard also drops pairs above the m-th smallest of its own, which can never
+be selected). The merge drops pairs found by two shards and keeps the m smallest: the same set as one
+approximate build, since all shards agree on t_hi (`plan_threshold(..., mode="approximate")`: the pair
+sample, refined on sampled anchor rows, deterministic).
 """
 
 from __future__ import annotations
@@ -31,6 +38,8 @@ from .fast import (
 )
 from .selection import PositivePairs
 
+MODES = ("exact", "approximate")
+
 logger = logging.getLogger(__name__)
 
 SHARD_NAME = "shard-{k:05d}-of-{n:05d}.npz"
@@ -42,21 +51,47 @@ class InsufficientPairsError(RuntimeError):
     """The shards' union holds fewer than m pairs: t_hi was too small; rebuild with a larger bound."""
 
 
-def plan_threshold(windows: np.ndarray, m: int, seed: int = 0) -> float:
+def _check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise ValueError(f"Unknown pair mode {mode!r}; valid: {list(MODES)}.")
+
+
+def plan_threshold(
+    windows: np.ndarray, m: int, seed: int = 0, mode: str = "exact", approximate_options: dict | None = None
+) -> float:
     """The global upper bound t_hi every shard uses; deterministic in (windows, m, seed).
 
     Sampled so that count(d <= t_hi) >= m except with a probability of order 1e-7 (exact when N is small);
     if it ever fails, `merge_shards` raises `InsufficientPairsError` and a larger bound must be used.
+    Approximate mode plans with the options' seed and sample size, as a single approximate build does.
     """
+    _check_mode(mode)
+    if mode == "approximate":
+        return approximate_bounds(windows, m, approximate_options)[0]
     return next(plan(windows, m, seed=seed).bounds())
 
 
-def shard_rows(n_frames: int, shard_index: int, num_shards: int) -> tuple[int, int]:
-    """Anchor rows [lo, hi) of a shard: contiguous, each shard ~P / num_shards pairs."""
+def approximate_bounds(
+    windows: np.ndarray, m: int, approximate_options: dict | None = None
+) -> tuple[float, ...]:
+    """Increasing t_hi candidates of an approximate build (the last is inf), as the single build uses."""
+    from .approximate import WindowFrames, WindowIndex, pass_bounds, resolve_options
+
+    opts = resolve_options(approximate_options)
+    frames = WindowFrames.from_windows(check_windows(windows))
+    return pass_bounds(frames, WindowIndex(frames, opts), m, opts)[1]
+
+
+def shard_rows(n_frames: int, shard_index: int, num_shards: int, mode: str = "exact") -> tuple[int, int]:
+    """Anchor rows [lo, hi) of a shard: contiguous, each shard ~P / num_shards pairs (exact: anchor i
+    compares with all j > i) or ~N / num_shards anchors (approximate: the same work per anchor)."""
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise ValueError(
             f"shard_index must lie in [0, {num_shards}), got {shard_index} (num_shards={num_shards})."
         )
+    _check_mode(mode)
+    if mode == "approximate":
+        return shard_index * n_frames // num_shards, (shard_index + 1) * n_frames // num_shards
     total = total_pairs(n_frames)
 
     def boundary(k: int) -> int:
@@ -113,8 +148,12 @@ def build_shard(
     settings_fingerprint: str = "",
     progress: bool = False,
     n_threads: int | None = None,
+    mode: str = "exact",
+    approximate_options: dict | None = None,
 ) -> Path:
     """Write every pair with DTW <= t_hi whose anchor row lies in this shard; returns the shard's path.
+
+    mode="approximate": only the pairs of its anchors' ANN candidates (`approximate_options`).
 
     `settings_fingerprint` (chosen by the caller: dataset, horizon, quantile, scale...) is stored and checked
     by `merge_shards`. An existing valid shard with the same settings is kept (resume); a corrupt or
@@ -126,7 +165,8 @@ def build_shard(
     t_hi = float(t_hi)
     if not t_hi >= 0.0:
         raise ValueError(f"t_hi must be a non-negative bound (inf allowed), got {t_hi}.")
-    lo, hi = shard_rows(n, shard_index, num_shards)
+    _check_mode(mode)
+    lo, hi = shard_rows(n, shard_index, num_shards, mode)
     meta = {
         "format": FORMAT_VERSION,
         "settings_fingerprint": settings_fingerprint,
@@ -138,11 +178,17 @@ def build_shard(
         "rows": [lo, hi],
         "windows_sha256": windows_digest(w),
     }
+    if mode == "approximate":  # exact shards keep their old metadata (and stay resumable)
+        from .approximate import result_options
+
+        meta["mode"] = mode
+        meta["approximate"] = result_options(approximate_options)
     path = shard_path(out_dir, shard_index, num_shards)
     if path.exists():
         try:
             old, *_ = _read_shard(path)
             old.pop("n_pairs", None)
+            old.pop("stats", None)
             if old == meta:
                 logger.info("Shard %d/%d already built at %s: skipping.", shard_index, num_shards, path)
                 return path
@@ -150,8 +196,15 @@ def build_shard(
         except ValueError as err:
             logger.warning("%s Rebuilding it.", err)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with numba_threads(n_threads):
-        d, i, j = collect_pairs(FrameTiles(w), t_hi, lo, hi, progress=progress, desc=f"shard {shard_index}")
+    if mode == "approximate":
+        d, i, j, meta["stats"] = _approximate_shard(
+            w, m, t_hi, lo, hi, approximate_options, n_threads, progress
+        )
+    else:
+        with numba_threads(n_threads):
+            d, i, j = collect_pairs(
+                FrameTiles(w), t_hi, lo, hi, progress=progress, desc=f"shard {shard_index}"
+            )
     index_dtype = np.int32 if n < 2**31 else np.int64
     i, j = i.astype(index_dtype, copy=False), j.astype(index_dtype, copy=False)
     meta["n_pairs"] = len(d)
@@ -178,6 +231,20 @@ def build_shard(
     return path
 
 
+def _approximate_shard(w, m, t_hi, lo, hi, approximate_options, n_threads, progress):
+    """(d, i, j, counters) of the ANN-candidate pairs of anchors [lo, hi) with DTW <= t_hi."""
+    from .approximate import WindowFrames, WindowIndex, check_memory, collect_candidates, resolve_options
+
+    opts = resolve_options({**(approximate_options or {}), "threads": n_threads})
+    frames = WindowFrames.from_windows(w)
+    check_memory(frames.n, frames.h, frames.ft.shape[0], m, opts)
+    with numba_threads(n_threads):
+        index = WindowIndex(frames, opts, progress=progress)
+        store, counts = collect_candidates(frames, index, m, t_hi, opts, lo, hi, progress=progress)
+    d, i, j = store.arrays()
+    return d, i, j, {**counts, **index.params}
+
+
 def merge_shards(out_dir: str | Path, settings_fingerprint: str) -> PositivePairs:
     """Exactly the single-build positives from a complete, consistent set of shards in `out_dir`.
 
@@ -185,13 +252,22 @@ def merge_shards(out_dir: str | Path, settings_fingerprint: str) -> PositivePair
     threshold, m, frame count or windows, and a corrupted file; raises `InsufficientPairsError` when the union
     holds fewer than m pairs (rebuild all shards with a larger t_hi).
     """
+    return merge_shards_with_stats(out_dir, settings_fingerprint)[0]
+
+
+def merge_shards_with_stats(
+    out_dir: str | Path, settings_fingerprint: str, windows: np.ndarray | None = None
+) -> tuple[PositivePairs, dict]:
+    """`merge_shards` plus the shards' summed counters; approximate shards with `windows` given also get
+    the recall measured on exact anchor rows (as a single approximate build records it)."""
     out_dir = Path(out_dir)
     files = sorted(p for p in out_dir.glob("shard-*-of-*.npz") if p.is_file())  # copies count as duplicates
     if not files:
         raise FileNotFoundError(f"No shard files (shard-*-of-*.npz) in {out_dir}.")
     shards: dict[int, tuple[Path, np.ndarray, np.ndarray, np.ndarray]] = {}
+    shard_stats: dict[int, dict] = {}
     ref: tuple[Path, dict] | None = None
-    agreed = ("format", "t_hi", "m", "num_shards", "n_frames", "windows_sha256")
+    agreed = ("format", "t_hi", "m", "num_shards", "n_frames", "windows_sha256", "mode", "approximate")
     for path in files:
         meta, i, j, d = _read_shard(path)
         if meta.get("settings_fingerprint") != settings_fingerprint:
@@ -217,6 +293,7 @@ def merge_shards(out_dir: str | Path, settings_fingerprint: str) -> PositivePair
         if k in shards:
             raise ValueError(f"Duplicate shard {k}: {shards[k][0]} and {path}. Remove one of them.")
         shards[k] = (path, i, j, d)
+        shard_stats[k] = meta.get("stats") or {}
     assert ref is not None
     meta = ref[1]
     num_shards, n, m, t_hi = (
@@ -234,6 +311,17 @@ def merge_shards(out_dir: str | Path, settings_fingerprint: str) -> PositivePair
     d = np.concatenate([shards[k][3] for k in order])
     i = np.concatenate([shards[k][1] for k in order])
     j = np.concatenate([shards[k][2] for k in order])
+    mode = meta.get("mode", "exact")
+    stats: dict = {"mode": mode, "num_shards": num_shards, "t_hi": t_hi}
+    if mode == "approximate":  # a pair can be the candidate of anchors in two shards
+        key, first = np.unique(i.astype(np.int64) * n + j, return_index=True)
+        d, i, j = d[first], key // n, key % n
+        for k in order:
+            for name, value in shard_stats[k].items():
+                if name.startswith("n_"):
+                    stats[name] = stats.get(name, 0) + value
+                else:
+                    stats.setdefault(name, value)
     if len(d) < m:
         raise InsufficientPairsError(
             f"The {num_shards} shards hold {len(d)} pairs with DTW <= t_hi={t_hi:.6g}, fewer than the m={m} "
@@ -242,4 +330,23 @@ def merge_shards(out_dir: str | Path, settings_fingerprint: str) -> PositivePair
     logger.info(
         "Merged %d shards: %d pairs <= t_hi=%.6g, keeping the %d smallest", num_shards, len(d), t_hi, m
     )
-    return select_smallest(d, i, j, m, n)
+    pairs = select_smallest(d, i, j, m, n)
+    stats["threshold"] = pairs.threshold
+    if mode == "approximate" and windows is not None:
+        from .approximate import WindowFrames, measure_recall, recall_anchors, resolve_options
+
+        opts = resolve_options(meta.get("approximate"))
+        frames = WindowFrames.from_windows(check_windows(windows))
+        if windows_digest(windows) != meta["windows_sha256"]:
+            raise ValueError(
+                "merge_shards_with_stats: `windows` are not the windows the shards were built on."
+            )
+        stats.update(
+            measure_recall(frames, pairs, recall_anchors(n, int(opts["recall_anchors"]), opts["seed"]))
+        )
+        logger.info(
+            "Merged approximate shards: recall %.4f on %d anchor rows",
+            stats["recall"],
+            stats["recall_anchors"],
+        )
+    return pairs, stats
