@@ -79,7 +79,8 @@ class RecordConfig:
 class PairSettings:
     # Length of the future action window compared by DTW.
     dtw_horizon: int = ClassKnnConfig.dtw_horizon
-    # Global quantile K: the floor(K * P) closest of all P frame pairs are positives.
+    # Global quantile K: the floor(K * P) closest of all P frame pairs are positives. For 100k+ frames choose
+    # ~k positives per frame: K = k / (N - 1) (pairs.approximate.quantile_for), e.g. 40 per frame at 1M frames.
     pair_quantile: float = ClassKnnConfig.pair_quantile
     # Per-action-dimension factor applied before DTW, e.g. [1,1,1,0.5,0.5,0.5,0.5,0.5,0.5,1].
     dtw_scale: list[float] | None = None
@@ -255,9 +256,15 @@ def run_pairs(cfg: PairsConfig) -> int:
     from lerobot.configs import FeatureType  # noqa: PLC0415
     from lerobot.utils.feature_utils import dataset_to_policy_features  # noqa: PLC0415
 
-    from .data import pair_cache_path, pair_inputs  # noqa: PLC0415
+    from .data import cache_mode, pair_cache_path, pair_inputs  # noqa: PLC0415
     from .pairs import action_windows, num_positives  # noqa: PLC0415
-    from .pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, write_pairs  # noqa: PLC0415
+    from .pairs.cache import (  # noqa: PLC0415
+        load_or_build_pairs,
+        pair_fingerprint,
+        read_pairs,
+        read_stats,
+        write_pairs,
+    )
 
     if cfg.launcher not in (None, "local", "slurm"):
         raise SystemExit(f"--launcher must be local or slurm, got {cfg.launcher!r}.")
@@ -269,12 +276,13 @@ def run_pairs(cfg: PairsConfig) -> int:
     )  # fmt: skip
     if policy.pair_mode == "online":
         raise SystemExit("--policy.pair_mode=online has no cache to build: it computes DTW on each batch.")
+    mode = cache_mode(policy)
     features = dataset_to_policy_features(meta.features)
     policy.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
     frames, actions, scale = pair_inputs(policy, meta)
     path = pair_cache_path(policy, meta.root)
     fingerprint = pair_fingerprint(
-        actions, frames.episode_index, policy.dtw_horizon, policy.pair_quantile, scale
+        actions, frames.episode_index, policy.dtw_horizon, policy.pair_quantile, scale, mode=mode
     )
     if cfg.check:
         pairs, why = read_pairs(path, fingerprint)
@@ -285,42 +293,47 @@ def run_pairs(cfg: PairsConfig) -> int:
         return 0 if pairs is not None else 1
 
     shard_dir = path.with_suffix(".shards")
+    stats: dict | None = None
     if cfg.num_shards > 1 or cfg.merge or cfg.launcher:
         from .pairs import shards  # noqa: PLC0415
 
         windows = action_windows(actions, frames.episode_index, policy.dtw_horizon, scale)
         m = num_positives(len(windows), policy.pair_quantile)
         if cfg.launcher:
-            from .pairs.distributed import run_local, run_slurm  # noqa: PLC0415 (datatrove: optional)
+            from .pairs.distributed import run_local_with_stats, run_slurm  # noqa: PLC0415 (datatrove: optional)
 
             shard_dir.mkdir(parents=True, exist_ok=True)
             windows_path = shard_dir / "windows.npy"
             np.save(windows_path, windows)
             if cfg.launcher == "slurm":
                 run_slurm(windows_path, shard_dir, cfg.num_shards, partition=cfg.partition, m=m,
-                          settings_fingerprint=fingerprint)  # fmt: skip
+                          settings_fingerprint=fingerprint, mode=mode)  # fmt: skip
                 print(
                     f"submitted {cfg.num_shards} shard jobs; merge with `lerobot-class pairs --merge=true ...`"
                 )
                 return 0
-            pairs = run_local(windows_path, shard_dir, cfg.num_shards, cfg.workers, m=m,
-                              settings_fingerprint=fingerprint)  # fmt: skip
+            pairs, stats = run_local_with_stats(windows_path, shard_dir, cfg.num_shards, cfg.workers, m=m,
+                                                settings_fingerprint=fingerprint, mode=mode)  # fmt: skip
         elif cfg.merge:
-            pairs = shards.merge_shards(shard_dir, fingerprint)
+            pairs, stats = shards.merge_shards_with_stats(
+                shard_dir, fingerprint, windows if mode == "approximate" else None
+            )
         else:
-            t_hi = shards.plan_threshold(windows, m)  # deterministic: every shard agrees on it
+            t_hi = shards.plan_threshold(windows, m, mode=mode)  # deterministic: every shard agrees on it
             out = shards.build_shard(windows, m, t_hi, cfg.shard_index, cfg.num_shards, shard_dir,
-                                     settings_fingerprint=fingerprint, progress=True)  # fmt: skip
+                                     settings_fingerprint=fingerprint, progress=True, mode=mode)  # fmt: skip
             print(f"shard written: {out}")
             return 0
-        write_pairs(path, pairs, fingerprint)
+        write_pairs(path, pairs, fingerprint, stats)
     else:
         pairs = load_or_build_pairs(path, actions, frames.episode_index, policy.dtw_horizon, policy.pair_quantile,
-                                    scale, policy.pair_engine)  # fmt: skip
+                                    scale, policy.pair_engine, mode=mode)  # fmt: skip
+        stats = read_stats(path)
+    recall = f", recall {stats['recall']:.4f} (sampled exact rows)" if stats and "recall" in stats else ""
     per_frame = 2 * len(pairs) / pairs.n_frames
     print(
         f"{path}: {len(pairs)} positives over {pairs.n_frames} frames, threshold {pairs.threshold:.6g}, "
-        f"{per_frame:.1f} positives per frame"
+        f"{per_frame:.1f} positives per frame{recall}"
     )
     return 0
 

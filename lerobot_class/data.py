@@ -156,9 +156,17 @@ def normalized_actions(actions: np.ndarray, config, stats: dict) -> np.ndarray:
     return out.double().numpy()
 
 
+def cache_mode(config) -> str:
+    """The pair cache's build mode for a policy's `pair_mode`: "exact" (precomputed) or "approximate"."""
+    if config.pair_mode == "online":
+        raise ValueError("pair_mode='online' has no pair cache: it computes each batch's DTW on the fly.")
+    return "approximate" if config.pair_mode == "approximate" else "exact"
+
+
 def pair_cache_path(config, root: str | Path | None = None) -> Path:
-    """`<pair_cache_dir or dataset root/class_pairs>/pairs-h<horizon>-q<quantile>.npz`."""
-    name = f"pairs-h{config.dtw_horizon}-q{config.pair_quantile:g}.npz"
+    """`<pair_cache_dir or dataset root/class_pairs>/pairs-h<horizon>-q<quantile>[-approximate].npz`."""
+    suffix = "-approximate" if cache_mode(config) == "approximate" else ""
+    name = f"pairs-h{config.dtw_horizon}-q{config.pair_quantile:g}{suffix}.npz"
     if config.pair_cache_dir:
         return Path(config.pair_cache_dir) / name
     if root is None:
@@ -193,5 +201,6 @@ def load_dataset_pairs(config, meta, stats: dict | None = None, progress: bool =
             scale=scale,
             engine=config.pair_engine,
             progress=progress,
+            mode=cache_mode(config),
         )
     return frames, pairs
