@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).absolute().parent))  # benchmarks/ (pair_c
 from pair_cache import smooth_trajectories  # noqa: E402
 
 from lerobot_class.pairs import action_windows, num_positives  # noqa: E402
-from lerobot_class.pairs.fast import numba_positive_pairs  # noqa: E402
+from lerobot_class.pairs.numba_dtw import numba_positive_pairs  # noqa: E402
 
 
 def aeon_seconds_per_pair(windows: np.ndarray, subset: int, n_jobs: int, seed: int) -> tuple[float, float]:

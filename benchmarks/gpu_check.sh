@@ -50,7 +50,7 @@ sys.path.insert(0, "benchmarks")
 from pair_cache import smooth_trajectories  # noqa: E402
 
 from lerobot_class.pairs import action_windows, num_positives  # noqa: E402
-from lerobot_class.pairs.fast import numba_positive_pairs  # noqa: E402
+from lerobot_class.pairs.numba_dtw import numba_positive_pairs  # noqa: E402
 from lerobot_class.pairs.torch_dtw import pairwise_dtw, torch_positive_pairs  # noqa: E402
 
 mode, out = sys.argv[1], sys.argv[2]

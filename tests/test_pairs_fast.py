@@ -14,10 +14,11 @@ import pytest
 import torch
 from aeon.distances import dtw_pairwise_distance
 
-from lerobot_class.pairs import action_windows, find_positive_pairs, num_positives
-from lerobot_class.pairs import fast as fast_module
+from lerobot_class.pairs import action_windows, find_positive_pairs, num_positives, numba_dtw, planning
 from lerobot_class.pairs.approximate import approximate_positive_pairs, pair_recall
-from lerobot_class.pairs.fast import dtw_of_pairs, numba_positive_pairs, pair_from_index
+from lerobot_class.pairs.kernels import _paired_dtw
+from lerobot_class.pairs.numba_dtw import numba_positive_pairs
+from lerobot_class.pairs.planning import check_windows, pair_from_index
 from lerobot_class.pairs.reference import aeon_positive_pairs
 from lerobot_class.pairs.selection import PositivePairs
 from lerobot_class.pairs.shards import (
@@ -29,6 +30,14 @@ from lerobot_class.pairs.shards import (
     shard_rows,
 )
 from lerobot_class.pairs.torch_dtw import paired_dtw, pairwise_dtw, torch_positive_pairs
+
+
+def dtw_of_pairs(windows: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Exact DTW of the pairs (windows[i[k]], windows[j[k]]) by the engines' own one-pair kernel."""
+    w = check_windows(windows)
+    return _paired_dtw(
+        w, w.min(axis=1), w.max(axis=1), np.asarray(i, np.int64), np.asarray(j, np.int64), np.inf
+    )
 
 
 def trajectories(
@@ -118,14 +127,14 @@ def test_plan_when_dtw_equals_the_diagonal() -> None:
     w = np.repeat(rng.normal(size=(400, 1, 3)), 16, axis=1)
     m = num_positives(len(w), 0.025)
     for seed in range(5):
-        assert np.isfinite(fast_module.plan(w, m, seed=seed, sample_size=5_000).first)
+        assert np.isfinite(planning.plan(w, m, seed=seed, sample_size=5_000).first)
     assert_same(aeon_positive_pairs(w, m, progress=False), numba_positive_pairs(w, m, sample_size=5_000))
 
 
 def test_raised_bound_when_the_plan_is_too_small(monkeypatch, caplog) -> None:
     w = windows_of(200, 2, seed=3)
     m = num_positives(len(w), 0.05)
-    monkeypatch.setattr(fast_module.ThresholdPlan, "bounds", lambda self: iter([1e-6, 1e-3, np.inf]))
+    monkeypatch.setattr(planning.ThresholdPlan, "bounds", lambda self: iter([1e-6, 1e-3, np.inf]))
     with caplog.at_level(logging.WARNING):
         got = numba_positive_pairs(w, m, sample_size=500)
     assert "raising the bound" in caplog.text
@@ -360,13 +369,13 @@ def test_tile_pass_keeps_every_pair_under_t() -> None:
     """The cascade (box tests per sub-block, first + last cell, envelope, 8-lane and one-by-one DP) keeps
     exactly the pairs whose aeon DTW is <= t, for thresholds from very selective to loose."""
     w = windows_of(700, 2, seed=33, lengths=(5, 120))
-    tiles = fast_module.FrameTiles(w)
+    tiles = numba_dtw.FrameTiles(w)
     assert tiles.regular.any() and not tiles.regular.all()  # both DP paths run
     full = dtw_pairwise_distance(np.ascontiguousarray(w.transpose(0, 2, 1)))
     iu, ju = np.triu_indices(len(w), k=1)
     ref = full[iu, ju]
     for t in np.quantile(ref, [0.001, 0.02, 0.2]):
-        d, i, j = fast_module.collect_pairs(tiles, float(t))
+        d, i, j = numba_dtw.collect_pairs(tiles, float(t))
         order = np.lexsort((j, i))
         keep = ref <= t
         np.testing.assert_array_equal(i[order], iu[keep])

@@ -88,7 +88,7 @@ def find_positive_pairs_with_stats(
         engine = "torch" if torch.cuda.is_available() else "numba"
     stats = {"mode": "exact", "engine": engine}
     if engine == "numba":
-        from .fast import numba_positive_pairs
+        from .numba_dtw import numba_positive_pairs
 
         return numba_positive_pairs(windows, m, progress=progress), stats
     if engine == "torch":

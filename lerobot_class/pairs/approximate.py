@@ -11,7 +11,7 @@ Pipeline (every returned distance is an exact DTW; only the *set* may miss a few
    (2 m / N), plus each candidate's windows `shifts` steps earlier and later (DTW absorbs a time shift that
    L2 punishes: on recorded demos this lifts recall from ~0.96 to >= 0.995). Anchors with a positive among
    the last quarter (`frontier`) of their candidates get 2 k_c, repeatedly, up to `max_candidates`.
-4. Exact DTW of every candidate pair with the numba kernels of `fast` (one shared cost tile per anchor,
+4. Exact DTW of every candidate pair with the numba kernels of `kernels` (one shared cost tile per anchor,
    first + last cell and envelope bounds, abandoned DP) at one global t: the exact engine's pair-sample
    bound t_hi, refined on sampled anchor rows to ~1.1 m pairs (`refine_threshold`; rerun at t_hi if it
    proves too small). The m smallest unique (distance, i, j) survivors are the positives.
@@ -43,26 +43,14 @@ import numpy as np
 from numba import njit, prange
 from tqdm.auto import tqdm
 
-from .fast import (
-    SAFETY,
-    FrameTiles,
-    _cost_tile_cols,
-    _envelope_suffix,
-    _pair_dp,
-    check_m,
-    check_windows,
-    numba_threads,
-    sample_pairs,
-    select_smallest,
-    total_pairs,
-)
-from .selection import PositivePairs
-from .windows import check_actions, window_rows
+from .kernels import SAFETY, _cost_tile_cols, _envelope_suffix, _pair_dp, numba_threads
+from .numba_dtw import FrameTiles
+from .planning import SAMPLE_PAIRS, SAMPLE_Z, check_m, check_windows, sample_pairs, total_pairs
+from .selection import PositivePairs, select_smallest
+from .windows import scaled_actions, window_rows
 
 logger = logging.getLogger(__name__)
 
-SAMPLE_PAIRS = 200_000  # pairs sampled to plan t_hi (as the exact engine)
-SAMPLE_Z = 5.0
 BYTES_PER_POSITIVE = 100  # peak bytes per positive during the build (survivors, dedup, selection, output)
 
 DEFAULT_OPTIONS: dict = {
@@ -143,15 +131,7 @@ class WindowFrames:
         cls, actions: np.ndarray, episode_index: np.ndarray, horizon: int, scale: np.ndarray | None = None
     ) -> WindowFrames:
         """Same values as `action_windows(...)`, in O(N (A + H)) memory instead of O(N H A)."""
-        actions, _ = check_actions(actions, episode_index)
-        if scale is not None:
-            scale = np.asarray(scale, dtype=np.float64)
-            if scale.shape != (actions.shape[1],):
-                raise ValueError(
-                    f"scale must have shape ({actions.shape[1]},) (one per action dim), got {scale.shape}."
-                )
-            actions = actions * scale
-        ft = np.ascontiguousarray(actions.T)
+        ft = np.ascontiguousarray(scaled_actions(actions, episode_index, scale).T)
         r = np.ascontiguousarray(window_rows(episode_index, horizon), dtype=np.int64)
         lo, hi = _boxes(ft, r)
         return cls(ft, r, lo, hi)
@@ -182,7 +162,7 @@ def _boxes(ft, r):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# numba kernels (same cell-cost operation order as `fast`, so a pair gets the same bits in every engine)
+# numba kernels (same cell-cost operation order as `kernels`, so a pair gets the same bits in every engine)
 # ----------------------------------------------------------------------------------------------------------
 
 

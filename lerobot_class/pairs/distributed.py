@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .fast import plan
+from .planning import plan
 from .selection import PositivePairs, num_positives
 from .shards import (
     InsufficientPairsError,

@@ -25,18 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_file
-from .fast import (
-    FrameTiles,
-    check_m,
-    check_windows,
-    collect_pairs,
-    numba_threads,
-    pair_from_index,
-    plan,
-    select_smallest,
-    total_pairs,
-)
-from .selection import PositivePairs
+from .kernels import numba_threads
+from .numba_dtw import FrameTiles, collect_pairs
+from .planning import check_m, check_windows, pair_from_index, plan, total_pairs
+from .selection import PositivePairs, select_smallest
 
 MODES = ("exact", "approximate")
 

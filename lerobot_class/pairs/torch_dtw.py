@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .fast import check_m, check_windows, plan, select_smallest, total_pairs
-from .selection import PositivePairs
+from .planning import check_m, check_windows, plan, total_pairs
+from .selection import PositivePairs, select_smallest
 
 logger = logging.getLogger(__name__)
 

@@ -64,12 +64,20 @@ def action_windows(
     actions: np.ndarray, episode_index: np.ndarray, horizon: int, scale: np.ndarray | None = None
 ) -> np.ndarray:
     """(N, horizon, A) float64 windows of the (optionally per-dimension scaled) actions."""
+    return scaled_actions(actions, episode_index, scale)[window_rows(episode_index, horizon)]
+
+
+def scaled_actions(
+    actions: np.ndarray, episode_index: np.ndarray, scale: np.ndarray | None = None
+) -> np.ndarray:
+    """The checked (N, A) float64 actions, each dimension multiplied by `scale` (A,) when given: the points
+    every window is made of."""
     actions, _ = check_actions(actions, episode_index)
-    if scale is not None:
-        scale = np.asarray(scale, dtype=np.float64)
-        if scale.shape != (actions.shape[1],):
-            raise ValueError(
-                f"scale must have shape ({actions.shape[1]},) (one per action dim), got {scale.shape}."
-            )
-        actions = actions * scale
-    return actions[window_rows(episode_index, horizon)]
+    if scale is None:
+        return actions
+    scale = np.asarray(scale, dtype=np.float64)
+    if scale.shape != (actions.shape[1],):
+        raise ValueError(
+            f"scale must have shape ({actions.shape[1]},) (one per action dim), got {scale.shape}."
+        )
+    return actions * scale
