@@ -29,7 +29,7 @@ from lerobot_class.pairs.shards import (
     shard_path,
     shard_rows,
 )
-from lerobot_class.pairs.torch_dtw import paired_dtw, pairwise_dtw, torch_positive_pairs
+from lerobot_class.pairs.torch_dtw import pairwise_dtw, torch_positive_pairs
 
 
 def dtw_of_pairs(windows: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -191,8 +191,6 @@ def test_pairwise_dtw_matches_aeon(h, h2, dim, one_torch_thread) -> None:
     np.testing.assert_allclose(got.numpy(), ref, rtol=1e-12)
     chunked = pairwise_dtw(torch.from_numpy(x), torch.from_numpy(y), max_pairs=7)
     np.testing.assert_array_equal(chunked.numpy(), got.numpy())
-    diag = paired_dtw(torch.from_numpy(x[:9]), torch.from_numpy(y[:9]))
-    np.testing.assert_allclose(diag.numpy(), np.diag(ref[:, :9]), rtol=1e-12)
     f32 = pairwise_dtw(torch.from_numpy(x).float(), torch.from_numpy(y).float())
     assert f32.dtype == torch.float32
     np.testing.assert_allclose(f32.numpy(), ref, rtol=1e-4)

@@ -103,33 +103,6 @@ def pairwise_dtw(
     return out
 
 
-@torch.no_grad()
-def paired_dtw(
-    x: torch.Tensor, y: torch.Tensor, dtype: torch.dtype | None = None, max_pairs: int | None = None
-) -> torch.Tensor:
-    """(S,) DTW between x[s] (S, H, A) and y[s] (S, H', A): the diagonal of `pairwise_dtw`."""
-    x, y = _check_pair_inputs(x, y, dtype)
-    if x.shape[0] != y.shape[0]:
-        raise ValueError(f"paired_dtw needs as many x as y windows, got {x.shape[0]} and {y.shape[0]}.")
-    s, h, a = x.shape
-    w = y.shape[1]
-    out = torch.empty(s, dtype=x.dtype, device=x.device)
-    step = max_pairs or _default_max_pairs(x.device)
-    for s0 in range(0, s, step):
-        xs, ys = x[s0 : s0 + step], y[s0 : s0 + step]
-
-        def cost(p: torch.Tensor, q: torch.Tensor, xs=xs, ys=ys) -> torch.Tensor:
-            diff = xs[:, p, 0] - ys[:, q, 0]
-            total = diff * diff
-            for ch in range(1, a):
-                diff = xs[:, p, ch] - ys[:, q, ch]
-                total = total + diff * diff
-            return total
-
-        out[s0 : s0 + step] = _dtw_diagonals(cost, (xs.shape[0],), h, w, x)
-    return out
-
-
 def torch_positive_pairs(
     windows: np.ndarray,
     m: int,
