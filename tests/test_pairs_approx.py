@@ -24,32 +24,17 @@ from lerobot_class.pairs.approximate import (
 )
 from lerobot_class.pairs.cache import load_or_build_pairs, pair_fingerprint, read_pairs, read_stats
 from lerobot_class.pairs.reference import aeon_positive_pairs
-from lerobot_class.pairs.selection import PositivePairs
 from lerobot_class.pairs.shards import build_shard, merge_shards, merge_shards_with_stats, plan_threshold
 
 pytest.importorskip("faiss")
 
+from test_pairs_fast import assert_same  # noqa: E402
+from test_pairs_fast import trajectories as fast_trajectories  # noqa: E402
+
 
 def trajectories(n: int, dim: int, seed: int, lengths: tuple[int, int] = (20, 80)):
-    rng = np.random.default_rng(seed)
-    actions, episodes, total, e = [], [], 0, 0
-    while total < n:
-        size = min(int(rng.integers(lengths[0], lengths[1] + 1)), n - total)
-        steps = rng.normal(0.0, 0.3, size=(size, dim))
-        actions.append(np.cumsum(np.cumsum(steps, axis=0) * 0.2, axis=0) + rng.normal(0.0, 1.0, size=dim))
-        episodes.append(np.full(size, e))
-        total += size
-        e += 1
-    return np.concatenate(actions), np.concatenate(episodes)
-
-
-def assert_same(ref: PositivePairs, got: PositivePairs) -> None:
-    assert got.n_frames == ref.n_frames
-    np.testing.assert_array_equal(got.i, ref.i)
-    np.testing.assert_array_equal(got.j, ref.j)
-    np.testing.assert_allclose(got.distance, ref.distance, rtol=1e-9, atol=1e-12)
-    np.testing.assert_array_equal(got.weight, ref.weight)
-    assert got.threshold == pytest.approx(ref.threshold, rel=1e-9, abs=1e-12)
+    """test_pairs_fast's smooth multi-episode walks, with longer episodes by default."""
+    return fast_trajectories(n, dim, seed, lengths)
 
 
 # few candidates, a 2-D projection and no doubling: the recall is well below 1
