@@ -80,6 +80,21 @@ def test_save_rollout_video_and_figure(tmp_path):
     assert png.name == "x.png" and png.stat().st_size > 0
 
 
+# ------------------------------------------------------------------------ committed outputs (fast)
+@pytest.mark.parametrize("name", ["quickstart.ipynb", "what_class_learns.ipynb"])
+def test_notebooks_are_committed_with_their_outputs(name):
+    """They read without running: every code cell ran, in order, and the figures are in the file."""
+    import nbformat
+
+    nb = nbformat.read(EXAMPLES / name, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    counts = [c.get("execution_count") for c in code]
+    assert None not in counts and counts == sorted(counts), counts
+    images = [o for c in code for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+    errors = [o for c in code for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert images and not errors
+
+
 # ---------------------------------------------------------------------------------- notebooks (slow)
 def _execute(name: str, out_dir: Path) -> object:
     import nbformat
