@@ -6,6 +6,8 @@ from typing import Any
 
 import gymnasium as gym
 
+from .fetch import register_fetch_envs
+
 PUSHT_RAND_COLOR_ID = "lerobot_class/PushTRandColor-v0"
 ALOHA_DYN_CAM_ID = "lerobot_class/AlohaTransferCubeDynCam-v0"
 
@@ -40,11 +42,7 @@ def register_envs() -> None:
     ):
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=entry)
-    try:
-        from .fetch import register_fetch_envs
-    except ImportError:  # gymnasium-robotics not installed
-        return
-    register_fetch_envs()
+    register_fetch_envs()  # gymnasium-robotics itself is imported only when a Fetch env is made
 
 
 register_envs()
