@@ -115,10 +115,10 @@ def test_the_plugin_registers_without_importing_modeling(tmp_path):
         "import sys, lerobot_policy_class\n"
         "from lerobot.configs import PreTrainedConfig\n"
         "assert {'class_knn', 'class_diffusion'} <= set(PreTrainedConfig.get_known_choices())\n"
-        "print(sorted(m for m in sys.modules if 'modeling_class' in m))\n"
+        "print(sorted(m for m in sys.modules if 'modeling_class' in m or m == 'numba'))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert out.stdout.strip() == "[]"  # neither the modeling code nor numba (the DTW engines) at start-up
 
 
 def test_every_config_field_is_documented():

@@ -46,7 +46,8 @@ from tqdm.auto import tqdm
 from .kernels import SAFETY, _cost_tile_cols, _envelope_suffix, _pair_dp, numba_threads
 from .numba_dtw import FrameTiles
 from .planning import SAMPLE_PAIRS, SAMPLE_Z, check_m, check_windows, sample_pairs, total_pairs
-from .selection import PositivePairs, select_smallest
+from .selection import PositivePairs
+from .smallest import select_smallest
 from .windows import scaled_actions, window_rows
 
 logger = logging.getLogger(__name__)

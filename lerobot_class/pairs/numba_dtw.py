@@ -36,7 +36,8 @@ from tqdm.auto import tqdm
 
 from .kernels import LANES, _frame_index, _tile_pass, numba_threads
 from .planning import check_m, check_windows, plan
-from .selection import PositivePairs, select_smallest
+from .selection import PositivePairs
+from .smallest import select_smallest
 
 logger = logging.getLogger(__name__)
 

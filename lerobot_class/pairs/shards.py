@@ -28,7 +28,8 @@ from ..atomic import atomic_file
 from .kernels import numba_threads
 from .numba_dtw import FrameTiles, collect_pairs
 from .planning import check_m, check_windows, pair_from_index, plan, total_pairs
-from .selection import PositivePairs, select_smallest
+from .selection import PositivePairs
+from .smallest import select_smallest
 
 MODES = ("exact", "approximate")
 

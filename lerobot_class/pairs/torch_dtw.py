@@ -17,7 +17,8 @@ import torch
 from tqdm.auto import tqdm
 
 from .planning import check_m, check_windows, plan, total_pairs
-from .selection import PositivePairs, select_smallest
+from .selection import PositivePairs
+from .smallest import select_smallest
 
 logger = logging.getLogger(__name__)
 
