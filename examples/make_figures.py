@@ -69,13 +69,12 @@ def dtw_histogram(checkpoint: Path, data: Path, repo_id: str, path: Path, sample
     """Sampled all-pair DTW distances of the normalised windows, with the threshold of the run's cache."""
     from lerobot.datasets import LeRobotDatasetMetadata
 
-    from lerobot_class import viz
+    from lerobot_class import ClassKnnConfig, viz
     from lerobot_class.data import load_dataset_pairs, pair_inputs
     from lerobot_class.pairs import action_windows
     from lerobot_class.pairs.online import pairwise_dtw
-    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
-    cfg = ClassKnnPolicy.from_pretrained(str(checkpoint)).config
+    cfg = ClassKnnConfig.from_pretrained(str(checkpoint))  # the run's pair settings; no weights needed
     meta = LeRobotDatasetMetadata(repo_id, root=data)
     frames, pairs = load_dataset_pairs(cfg, meta, progress=False)
     _, actions, scale = pair_inputs(cfg, meta)

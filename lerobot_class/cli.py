@@ -300,7 +300,7 @@ def run_pairs(cfg: PairsConfig) -> int:
         windows = action_windows(actions, frames.episode_index, policy.dtw_horizon, scale)
         m = num_positives(len(windows), policy.pair_quantile)
         if cfg.launcher:
-            from .pairs.distributed import run_local_with_stats, run_slurm  # noqa: PLC0415 (datatrove: optional)
+            from .pairs.distributed import run_local, run_slurm  # noqa: PLC0415 (datatrove: optional)
 
             shard_dir.mkdir(parents=True, exist_ok=True)
             windows_path = shard_dir / "windows.npy"
@@ -312,7 +312,7 @@ def run_pairs(cfg: PairsConfig) -> int:
                     f"submitted {cfg.num_shards} shard jobs; merge with `lerobot-class pairs --merge=true ...`"
                 )
                 return 0
-            pairs, stats = run_local_with_stats(windows_path, shard_dir, cfg.num_shards, cfg.workers, m=m,
+            pairs, stats = run_local(windows_path, shard_dir, cfg.num_shards, cfg.workers, m=m,
                                                 settings_fingerprint=fingerprint, mode=mode)  # fmt: skip
         elif cfg.merge:
             pairs, stats = shards.merge_shards_with_stats(

@@ -161,7 +161,7 @@ def test_sharded_approximate_equals_single_build(tmp_path) -> None:
 
 def test_datatrove_approximate(tmp_path) -> None:
     pytest.importorskip("datatrove")
-    from lerobot_class.pairs.distributed import run_local_with_stats
+    from lerobot_class.pairs.distributed import run_local
 
     actions, episodes = trajectories(700, 2, seed=7)
     w = action_windows(actions, episodes, 6)
@@ -170,7 +170,7 @@ def test_datatrove_approximate(tmp_path) -> None:
     m = num_positives(len(w), 0.02)
     options = {"min_candidates": 6, "candidate_factor": 0.5, "pca_dim": 4}
     single, single_stats = approximate_positive_pairs(w, m, options)
-    got, stats = run_local_with_stats(
+    got, stats = run_local(
         path, tmp_path / "shards", num_shards=2, workers=1, m=m, n_threads=1, mode="approximate",
         approximate_options=options,
     )  # fmt: skip

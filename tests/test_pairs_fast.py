@@ -354,7 +354,7 @@ def test_datatrove_local_launcher(tmp_path) -> None:
     path = tmp_path / "windows.npy"
     np.save(path, w)
     m = num_positives(len(w), 0.025)
-    got = run_local(path, tmp_path / "shards", num_shards=3, workers=1, n_threads=1)
+    got, _ = run_local(path, tmp_path / "shards", num_shards=3, workers=1, n_threads=1)
     assert_same(numba_positive_pairs(w, m), got)
     executor = run_slurm(path, tmp_path / "slurm", num_shards=5, partition="cpu", launch=False)
     assert executor.world_size == 5 and isinstance(executor.pipeline[0], PairShardStep)

@@ -141,33 +141,13 @@ def run_local(
     n_threads: int | None = None,
     mode: str = "exact",
     approximate_options: dict | None = None,
-) -> PositivePairs:
-    """Build all shards with a LocalPipelineExecutor (`workers` processes), merge and return the positives.
+) -> tuple[PositivePairs, dict]:
+    """Build all shards with a LocalPipelineExecutor (`workers` processes), merge them: (positives, the merged
+    shards' counters and, in approximate mode, the measured recall).
 
     `m` defaults to num_positives(N, quantile). Valid shards already in `out_dir` are reused. If the planned
     t_hi proves too small, the shards are rebuilt with the next larger bound (never approximated).
     """
-    return run_local_with_stats(
-        windows_path, out_dir, num_shards, workers, m, quantile, settings_fingerprint, logging_dir, seed,
-        n_threads, mode, approximate_options,
-    )[0]  # fmt: skip
-
-
-def run_local_with_stats(
-    windows_path: str | Path,
-    out_dir: str | Path,
-    num_shards: int,
-    workers: int,
-    m: int | None = None,
-    quantile: float = 0.025,
-    settings_fingerprint: str | None = None,
-    logging_dir: str | Path | None = None,
-    seed: int = 0,
-    n_threads: int | None = None,
-    mode: str = "exact",
-    approximate_options: dict | None = None,
-) -> tuple[PositivePairs, dict]:
-    """`run_local` plus the merged shards' counters (and, in approximate mode, the measured recall)."""
     _require_datatrove()
     from datatrove.executor import LocalPipelineExecutor  # noqa: PLC0415
 
