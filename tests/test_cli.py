@@ -85,3 +85,23 @@ def test_flags_parse_into_the_config():
 def test_bad_flags_are_named(argv, message):
     with pytest.raises(SystemExit, match=re.escape(message)):
         cli.main(argv)
+
+
+def test_record_renders_headless_without_a_gl_backend_set(tmp_path):
+    """`lerobot-class record` of a MuJoCo task works with MUJOCO_GL unset (it defaults to EGL, not a display)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    env["HF_HUB_OFFLINE"] = "1"
+    root = tmp_path / "aloha"
+    proc = subprocess.run(
+        [sys.executable, "-m", "lerobot_class.cli", "record", "--task=aloha_transfer_cube", "--driver=random",
+         "--dataset.repo_id=local/aloha", f"--dataset.root={root}", "--dataset.num_episodes=1", "--max_steps=3",
+         "--image_size=[48,64]", "--video=false"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((root / "meta" / "info.json").read_text())["total_frames"] == 3
