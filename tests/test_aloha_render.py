@@ -246,3 +246,23 @@ def test_train_and_eval_at_reduced_size(tmp_path):
     info = evaluate(ckpt, tmp_path / "eval", "--env.type=aloha_fast", "--env.task=AlohaTransferCube-v0",
                     "--env.observation_height=96", "--env.observation_width=128", "--env.episode_length=5")  # fmt: skip
     assert info["per_group"]["aloha_fast"]["n_episodes"] == 1
+
+
+def test_render_is_the_frame_the_policy_saw():
+    """env.render() (lerobot-eval's videos) is a fresh render of the current state at the observation size
+    by default, served from the step's own frame; a larger visualization size is still rendered at that size."""
+    env = make_aloha_env(observation_height=SMALL[0], observation_width=SMALL[1], render_mode="rgb_array")
+    env.reset(seed=3)
+    obs = env.step(plan_transfer_cube(3).joint_actions[0])[0]
+    frame = env.render()
+    fresh = _physics(env).render(height=SMALL[0], width=SMALL[1], camera_id="top")
+    np.testing.assert_array_equal(frame, fresh)
+    np.testing.assert_array_equal(frame, obs["pixels"]["top"])
+    frame[:] = 0  # a copy: the caller cannot change the next observation's frame
+    assert env.render().any()
+    env.close()
+    big = make_aloha_env(observation_height=SMALL[0], observation_width=SMALL[1], render_mode="rgb_array",
+                         visualization_height=240, visualization_width=320)  # fmt: skip
+    big.reset(seed=3)
+    assert big.render().shape == (240, 320, 3)
+    big.close()

@@ -118,6 +118,10 @@ class FastAlohaEnv(AlohaEnv):
     set to, so the two agree only at the default size. ``shadow_size`` (None: ``scaled_shadow_size``)
     sets the scene's shadow map, a render-only setting; pass 4096 for the stock map at any size, or 0 for
     no shadows (~2x faster again on software rendering, but a visibly different, flatter image).
+    ``render()`` (LeRobot's eval videos) defaults to the observation size, not gym_aloha's 480x640, and then
+    returns the ``top`` frame the last step already rendered instead of rendering again (a second 480x640
+    render per step made lerobot-eval ~3x slower on software rendering); pass ``visualization_height`` /
+    ``visualization_width`` for larger videos.
     """
 
     def __init__(
@@ -153,6 +157,9 @@ class FastAlohaEnv(AlohaEnv):
         self.cameras = cameras
         self._image_size = (int(height), int(width))
         self.shadow_size = scaled_shadow_size(*self._image_size) if shadow_size is None else int(shadow_size)
+        kwargs.setdefault("visualization_height", int(height))
+        kwargs.setdefault("visualization_width", int(width))
+        self._last_top: np.ndarray | None = None
         super().__init__(task, **kwargs)
         self.observation_space = self._build_observation_space()
 
@@ -205,7 +212,15 @@ class FastAlohaEnv(AlohaEnv):
             visual.global_.offwidth = max(visual.global_.offwidth, need_w)
         visual.quality.shadowsize = self.shadow_size
 
+    def render(self) -> np.ndarray:
+        """The ``top`` camera at the visualization size: the last observation's frame when it is that size."""
+        same_size = (self.visualization_height, self.visualization_width) == self._image_size
+        if same_size and self._last_top is not None:
+            return self._last_top.copy()
+        return super().render()
+
     def _format_raw_obs(self, raw_obs: dict) -> dict:
+        self._last_top = raw_obs.get("images", {}).get("top")
         if self.obs_type == "agent_pos":
             return {"agent_pos": raw_obs["qpos"]}
         images = {cam: raw_obs["images"][cam].copy() for cam in self.cameras}
