@@ -170,8 +170,10 @@ class ImageAugment(nn.Module):
         self, image_hw: tuple[int, int], resize_shape: tuple[int, int] | None, crop_shape, noise_std
     ):
         super().__init__()
+        self.image_hw = tuple(image_hw)
         self.target_hw = tuple(resize_shape or image_hw)
         self.crop_hw = tuple(crop_shape)
+        self._warned_size = False
         self.do_crop = self.crop_hw != self.target_hw
         self.center_crop = torchvision.transforms.CenterCrop(crop_shape)
         self.noise_std = noise_std
@@ -182,6 +184,14 @@ class ImageAugment(nn.Module):
         return batched_crop(x, offsets, self.crop_hw)
 
     def forward(self, x: Tensor, augment: bool) -> Tensor:
+        if not augment and tuple(x.shape[-2:]) != self.image_hw and not self._warned_size:
+            self._warned_size = True
+            logger.warning(
+                "Camera frames arrive at %dx%d but the policy was trained on %dx%d frames; they are resized, "
+                "which blurs them differently than the training data. Render at the training size for the "
+                "best match (lerobot-eval: --env.observation_height=%d --env.observation_width=%d).",
+                *x.shape[-2:], *self.image_hw, *self.image_hw,
+            )  # fmt: skip
         if tuple(x.shape[-2:]) != self.target_hw:
             # resize_shape, or an env rendering at another resolution than the training data (e.g. LeRobot's
             # pusht env renders 384x384 where lerobot/pusht holds 96x96): bring it to the trained size.
