@@ -137,3 +137,15 @@ def test_dyn_cam_rotates_pixels_not_physics():
     other = env.angle0
     env.reset(seed=1)
     assert env.angle0 != other
+
+
+@pytest.mark.parametrize("driver", ["smooth", "smooth_dart"])
+def test_smooth_expert_records_successful_demonstrations(tmp_path, driver):
+    """`--driver=smooth` (the memoryless Push-T expert built for imitation) records episodes that succeed."""
+    root = tmp_path / driver
+    report = record("pusht", root=root, repo_id=f"local/{driver}", num_episodes=2, seed=0, driver=driver,
+                    progress=False, video=False)  # fmt: skip
+    assert report.recorded == 2 and report.success_rate > 0.5
+    ds = LeRobotDataset(f"local/{driver}", root=root)
+    assert ds.meta.total_episodes == 2 and ds.meta.total_frames < 2 * 300
+    assert json.loads((root / "meta" / "class_record.json").read_text())["driver"] == driver

@@ -148,21 +148,31 @@ class PushTExpertDriver(Driver):
         return np.asarray(self.expert.act(), dtype=np.float32)
 
 
-PUSHT_DART_STD = 10.0  # px of executed-target noise for `--driver=feedback_dart`
+PUSHT_DART_STD = 10.0  # px of executed-target noise for `--driver=feedback_dart` / `smooth_dart`
 
 
-class PushTFeedbackDriver(Driver):
-    """The memoryless Push-T expert (`pusht_feedback`); with `dart_std` > 0 px, the executed target is
-    perturbed by Gaussian noise (DART) while the clean target is recorded as the label."""
+def pusht_state_expert(name: str):
+    """A memoryless Push-T expert by name: its `target(agent, block_pose)` is a function of the state."""
+    if name == "smooth":
+        from .pusht_smooth import PushTSmoothExpert
 
-    def __init__(self, dart_std: float = 0.0):
+        return PushTSmoothExpert()
+    from .pusht_feedback import PushTFeedbackExpert
+
+    return PushTFeedbackExpert()
+
+
+class PushTStateExpertDriver(Driver):
+    """A memoryless Push-T expert (`feedback`: pusht_feedback, `smooth`: pusht_smooth); with `dart_std` > 0 px
+    the executed target is perturbed by Gaussian noise (DART) while the clean target is recorded as the label."""
+
+    def __init__(self, expert: str = "feedback", dart_std: float = 0.0):
+        self.expert_name = expert
         self.dart_std = dart_std
 
     def reset(self, env: gym.Env, seed: int) -> dict:
-        from .pusht_feedback import PushTFeedbackExpert
-
         obs = super().reset(env, seed)
-        self.expert = PushTFeedbackExpert()
+        self.expert = pusht_state_expert(self.expert_name)
         self.rng = np.random.default_rng(seed)
         return obs
 
@@ -215,8 +225,10 @@ PUSHT = TaskSpec(
     to_frame=_pusht_frame,
     expert=PushTExpertDriver,
     other_drivers={
-        "feedback": PushTFeedbackDriver,
-        "feedback_dart": partial(PushTFeedbackDriver, dart_std=PUSHT_DART_STD),
+        "feedback": PushTStateExpertDriver,
+        "feedback_dart": partial(PushTStateExpertDriver, dart_std=PUSHT_DART_STD),
+        "smooth": partial(PushTStateExpertDriver, expert="smooth"),
+        "smooth_dart": partial(PushTStateExpertDriver, expert="smooth", dart_std=PUSHT_DART_STD),
     },
 )
 
