@@ -12,7 +12,7 @@ Chunks: the next chunk_size actions (the episode's last action repeated past its
 as in the class_knn bank.
 
 DART (`--dart`): the executed action is the expert's plus Gaussian noise, the recorded label is the
-expert's clean action; only for experts that can label any state (the Push-T feedback expert, Aloha's
+expert's clean action; only for experts that can label any state (the Push-T feedback and smooth experts, Aloha's
 open-loop plan cannot).
 
     python benchmarks/imitability.py                      # the README table
@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,7 +67,7 @@ class PushTTask(StateTask):
 
         self.env = gym.make("gym_pusht/PushT-v0", obs_type="state")
         self.expert_name = expert
-        self.markov_expert = expert == "feedback"
+        self.markov_expert = expert in ("feedback", "smooth")
         self.name = f"pusht ({expert})" if key == "absolute" else f"pusht ({expert}, {key} key)"
         self.key = key
 
@@ -80,12 +81,35 @@ class PushTTask(StateTask):
             return np.array([*pose[:2], c, s, c * d[0] + s * d[1], -s * d[0] + c * d[1]])
         return np.array([*agent, *pose[:2], c, s])
 
+    def agent_and_angle(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World agent xy (N, 2) and block angle (N,) from keys of either key mode."""
+        if self.key == "relative":  # block xy, cos, sin, agent in the block frame
+            c, s, d = keys[:, 2], keys[:, 3], keys[:, 4:6]
+            agent = keys[:, :2] + np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], 1)
+        else:  # agent xy, block xy, cos, sin
+            agent, c, s = keys[:, :2], keys[:, 4], keys[:, 5]
+        return agent, np.arctan2(s, c)
+
+    def chunk_frame(self, mode: str) -> ChunkFrame | None:
+        """`agent`: targets relative to the agent; `block`: that, turned into the block's frame; else None."""
+        if mode == "absolute":
+            return None
+
+        def frame(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            agent, angle = self.agent_and_angle(keys)
+            if mode == "agent":
+                return agent, np.broadcast_to(np.eye(2), (len(keys), 2, 2))
+            c, s = np.cos(angle), np.sin(angle)
+            return agent, np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+        return frame
+
     def reset(self, seed: int) -> np.ndarray:
         self.env.reset(seed=seed)
-        if self.expert_name == "feedback":
-            from lerobot_class.demos.pusht_feedback import PushTFeedbackExpert
+        if self.markov_expert:
+            from lerobot_class.demos.record import pusht_state_expert
 
-            self.expert = PushTFeedbackExpert()
+            self.expert = pusht_state_expert(self.expert_name)
         else:
             from lerobot_class.demos.pusht_expert import PushTExpert
 
@@ -98,7 +122,7 @@ class PushTTask(StateTask):
         return self._key(), float(info["coverage"]), bool(info["is_success"])
 
     def expert_action(self) -> np.ndarray:
-        if self.expert_name == "feedback":
+        if self.markov_expert:
             from lerobot_class.demos.pusht_feedback import read_pusht_state
 
             return self.expert.target(*read_pusht_state(self.env))
@@ -185,9 +209,9 @@ class FetchPushTask(StateTask):
         return np.asarray(self.expert.act(self.env), dtype=np.float64)
 
 
-def make_task(name: str, expert: str | None = None) -> StateTask:
+def make_task(name: str, expert: str | None = None, key: str = "absolute") -> StateTask:
     if name == "pusht":
-        return PushTTask(expert or "feedback")
+        return PushTTask(expert or "feedback", key=key)
     if name == "aloha_transfer_cube":
         return AlohaTask()
     if name == "fetch_push":
@@ -254,6 +278,11 @@ def action_chunks(actions: list[np.ndarray], chunk: int) -> np.ndarray:
     return np.concatenate(out)
 
 
+ChunkFrame = Callable[
+    [np.ndarray], tuple[np.ndarray, np.ndarray]
+]  # states (N, D) -> origins (N, A), R (N, A, A)
+
+
 @dataclass
 class OracleBank:
     keys: torch.Tensor
@@ -262,32 +291,51 @@ class OracleBank:
     key_span: np.ndarray
     act_lo: np.ndarray
     act_span: np.ndarray
+    frame: ChunkFrame | None = (
+        None  # chunks stored as R^T (a - origin) of their frame, mapped back when acting
+    )
 
     @classmethod
-    def build(cls, demos: Demos, chunk: int) -> OracleBank:
+    def build(cls, demos: Demos, chunk: int, frame: ChunkFrame | None = None) -> OracleBank:
         states = np.concatenate(demos.keys)
         key_lo, key_span = _minmax(states)
-        act_lo, act_span = _minmax(np.concatenate(demos.actions))
-        chunks = 2.0 * (action_chunks(demos.actions, chunk) - act_lo) / act_span - 1.0
+        raw = action_chunks(demos.actions, chunk)
+        if frame is not None:
+            origin, rot = frame(states)
+            raw = np.einsum("nji,ncj->nci", rot, raw - origin[:, None])
+        act_lo, act_span = _minmax(raw.reshape(-1, raw.shape[-1]))
+        chunks = 2.0 * (raw - act_lo) / act_span - 1.0
         keys = circle_keys(states, key_lo, key_span)
-        return cls(torch.from_numpy(keys), torch.from_numpy(chunks), key_lo, key_span, act_lo, act_span)
+        return cls(
+            torch.from_numpy(keys), torch.from_numpy(chunks), key_lo, key_span, act_lo, act_span, frame
+        )
 
     def act(self, state: np.ndarray, k: int, tau: float) -> np.ndarray:
         """class_knn's retrieval on the state key; returns the unnormalised chunk (T, A)."""
         query = torch.from_numpy(circle_keys(state[None], self.key_lo, self.key_span))
         chunk = knn_action_chunk(query, self.keys, self.chunks, k, tau)[0].numpy()
-        return (chunk + 1.0) / 2.0 * self.act_span + self.act_lo
+        chunk = (chunk + 1.0) / 2.0 * self.act_span + self.act_lo
+        if self.frame is not None:
+            origin, rot = self.frame(state[None])
+            chunk = origin[0] + chunk @ rot[0].T
+        return chunk
 
 
 def evaluate_oracle(
-    task: StateTask, bank: OracleBank, episodes: int, k: int, tau: float, n_action_steps: int
+    task: StateTask,
+    bank: OracleBank,
+    episodes: int,
+    k: int,
+    tau: float,
+    n_action_steps: int,
+    first_seed: int = FRESH_SEED_OFFSET,
 ) -> tuple[float, float]:
-    """(success rate, mean per-episode best reward / reward_scale) on fresh seeds."""
+    """(success rate, mean per-episode best reward / reward_scale) on fresh seeds first_seed, first_seed + 1, ..."""
     task._need_plan = False  # the oracle never asks the expert
     successes, best = 0, []
     try:
         for e in range(episodes):
-            key = task.reset(FRESH_SEED_OFFSET + e)
+            key = task.reset(first_seed + e)
             top, success, t = 0.0, False, 0
             while t < task.max_steps and not success:
                 for action in bank.act(key, k, tau)[:n_action_steps]:
@@ -309,7 +357,7 @@ DEFAULT_DEMOS = {"pusht": (12, 50, 206), "aloha_transfer_cube": (25, 50, 100), "
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", default="pusht,aloha_transfer_cube,fetch_push")
-    p.add_argument("--pusht-experts", default="feedback,planner")
+    p.add_argument("--pusht-experts", default="smooth,feedback,planner")
     p.add_argument("--demos", default=None, help="comma list of N (default: per task)")
     p.add_argument("--dart", default="0", help="comma list of executed-action noise std (task units)")
     p.add_argument("--eval-episodes", type=int, default=50)
@@ -318,6 +366,10 @@ def main() -> None:
     p.add_argument("--chunk", type=int, default=16)
     p.add_argument("--n-action-steps", type=int, default=16)
     p.add_argument("--quick", action="store_true", help="a seconds-long smoke run")
+    p.add_argument("--key", default="absolute", choices=("absolute", "relative"),
+                   help="Push-T key: absolute state, or the block pose + the agent in the block's frame")  # fmt: skip
+    p.add_argument("--chunks", default="absolute", choices=("absolute", "agent", "block"),
+                   help="Push-T chunks: absolute targets, relative to the agent, or that in the block's frame")  # fmt: skip
     args = p.parse_args()
     torch.set_num_threads(1)
     darts = [float(x) for x in args.dart.split(",")]
@@ -338,14 +390,15 @@ def main() -> None:
         else:
             episodes = args.eval_episodes
         for expert in experts:
-            task = make_task(task_name, expert)
+            task = make_task(task_name, expert, args.key)
+            frame = task.chunk_frame(args.chunks) if isinstance(task, PushTTask) else None
             for dart in darts:
                 if dart > 0 and not task.markov_expert:
                     continue
                 demos = record_demos(task, max(sizes), dart)
                 for n in sizes:
                     sub = Demos(demos.keys[:n], demos.actions[:n], demos.tried, demos.seconds)
-                    bank = OracleBank.build(sub, args.chunk)
+                    bank = OracleBank.build(sub, args.chunk, frame)
                     success, reward = evaluate_oracle(
                         task, bank, episodes, args.k, args.tau, args.n_action_steps
                     )
@@ -366,6 +419,7 @@ def main() -> None:
                     )
     print(
         f"\nk_nn={args.k}, tau_nn={args.tau}, chunk={args.chunk}, n_action_steps={args.n_action_steps}, "
+        f"Push-T key {args.key}, chunks {args.chunks}, "
         f"{episodes} fresh evaluation seeds from {FRESH_SEED_OFFSET}; expert success over the seeds tried."
     )
 

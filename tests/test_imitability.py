@@ -48,6 +48,24 @@ def test_oracle_uses_the_policy_retrieval_and_equals_a_literal_knn() -> None:
     assert torch.is_tensor(bank.keys) and bank.keys.shape == (len(states), 12)
 
 
+@pytest.mark.parametrize("mode", ["agent", "block"])
+def test_relative_chunks_start_from_the_query_agent(mode: str) -> None:
+    """Chunks stored relative to the frame's agent (and block angle) are replayed from the query's agent."""
+    task = imitability.make_task("pusht", "smooth")
+    demos = imitability.record_demos(task, 1, dart=0.0, seed=2)
+    bank = imitability.OracleBank.build(demos, chunk=16, frame=task.chunk_frame(mode))
+    states, actions = np.concatenate(demos.keys), demos.actions[0]
+    query = states[7] + np.array([2.0, -1.0, 0.0, 0.0, 0.0, 0.0])  # the agent moved, same block pose
+    q = imitability.circle_keys(query[None], bank.key_lo, bank.key_span)  # the keys the first test checks
+    nearest = int(np.argmax(bank.keys.numpy() @ q[0]))
+    chunk = actions[np.minimum(np.arange(nearest, nearest + 16), len(actions) - 1)]
+    angle_q, angle_n = np.arctan2(query[5], query[4]), np.arctan2(states[nearest][5], states[nearest][4])
+    turn = angle_q - angle_n if mode == "block" else 0.0
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    expected = query[:2] + (chunk - states[nearest][:2]) @ rot.T
+    np.testing.assert_allclose(bank.act(query, k=1, tau=0.01), expected, atol=1e-6)
+
+
 def test_dart_labels_are_clean_and_execution_is_noisy() -> None:
     """DART: the recorded label is the expert's action in the visited state, the executed one is perturbed."""
     task = imitability.make_task("pusht", "feedback")
@@ -73,7 +91,7 @@ def test_quick_run_prints_one_row_per_task() -> None:
     rows = [
         line for line in proc.stdout.splitlines() if line.startswith("| pusht") or line.startswith("| aloha")
     ]
-    assert len(rows) == 3, proc.stdout  # pusht feedback, pusht planner, aloha
+    assert len(rows) == 4, proc.stdout  # pusht smooth, feedback and planner; aloha
     cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
     assert all(c[1] == "2" for c in cells)  # two demonstrations each
     assert cells[-1][0] == "aloha_transfer_cube" and cells[-1][3] == "100%"  # its open-loop plan never fails
