@@ -8,11 +8,15 @@ the real `lerobot-eval`, and report the maximum and the final success rate (mean
 - `knn_imagenet`  kNN over the ImageNet encoder (needs the weights; skipped when they cannot be fetched)
 - `class_dp`      Diffusion Policy fine-tuned from the CLASS encoder (class_diffusion)
 - `dp`            LeRobot's Diffusion Policy from ImageNet (from random init when offline)
+- `oracle`        the ceiling: the same kNN over privileged simulator state (`benchmarks/imitability.py`) on
+                  the same demonstrations and the same evaluation seeds
 
 Scales: `cpu-small` (a real number in under 30 minutes on 2 CPU cores: low-resolution Push-T, few
-steps, 10 evaluation episodes) and `gpu-full` (the paper's settings on one GPU: 50 evaluation episodes,
-3 seeds, all tasks). `--tiny` is a smoke configuration for tests. Writes `results.csv`, `results.md`
-and `success_vs_step.png` into `--out-dir`.
+steps, 10 evaluation episodes), `cpu` (<= 90 minutes per task on 2 CPU cores: Aloha transfer-cube from 50
+demonstrations rendered at 120x160, Push-T from 206; 50 evaluation episodes for the final checkpoint,
+Diffusion Policy trained for the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
+GPU: 50 evaluation episodes, 3 seeds, all tasks). `--tiny` is a smoke configuration for tests. Writes
+`results.csv`, `results.md` and `success_vs_step.png` into `--out-dir`.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ import json
 import logging
 import os
 import platform
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -44,13 +50,23 @@ class Scale:
     evals: int  # checkpoints evaluated during training (the last one is the final value)
     eval_episodes: int
     batch_size: int
-    image: list[int] | None
+    image: list[int] | dict[str, list[int]] | None  # the encoder's input (H, W), or per task family
     keypoints: int
     dp_down_dims: list[int] | None
     dp_inference_steps: int
     max_episode_steps: dict[str, int] = field(default_factory=dict)
     device: str = "cpu"
     driver: str = "expert"  # "random" only for the smoke configuration
+    record_image: dict[str, tuple[int, int]] = field(default_factory=dict)  # render size per task family
+    video: bool = True  # False: PNG frames (a CPU training step decodes them in ms)
+    knn_args: dict[str, tuple[str, ...]] = field(default_factory=dict)  # extra class_knn flags per family
+    # Episodes at the checkpoints before the last (None: eval_episodes).
+    curve_eval_episodes: int | None = None
+    # DP trains for the wall-clock seconds class_knn took (its steps from a short timing run).
+    dp_equal_time: bool = False
+
+    def image_for(self, family: str) -> list[int] | None:
+        return self.image.get(family) if isinstance(self.image, dict) else self.image
 
 
 PAPER_K = {"pusht": 0.015}  # pair_quantile per task family; 0.025 otherwise
@@ -69,13 +85,22 @@ TASKS = {
     "fetch_push": ("fetch_push", None, ["--env.type=fetch_push"]),
     "fetch_push_dyn_cam": ("fetch_push", "dyn_cam", ["--env.type=fetch_push_dyn_cam"]),
 }
-ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp")
+ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "oracle")
+# Push-T recording driver -> the imitability benchmark's expert of the same demonstrations.
+ORACLE_EXPERT = {"expert": "planner", "feedback": "feedback", "smooth": "smooth"}
 
 SCALES = {
     "cpu-small": Scale(
         tasks=("pusht",), methods=("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp"), seeds=(0,),
         episodes={"pusht": 30}, steps=800, dp_steps=400, evals=2, eval_episodes=10, batch_size=64,
         image=[48, 48], keypoints=16, dp_down_dims=[64, 128, 256], dp_inference_steps=10,
+    ),
+    "cpu": Scale(
+        tasks=("aloha", "pusht"), methods=("class_knn", "knn_random", "oracle", "dp"), seeds=(0,),
+        episodes={"aloha": 50, "pusht": 206}, steps=2000, dp_steps=0, evals=2, eval_episodes=50, batch_size=64,
+        image={"aloha": [72, 96], "pusht": [64, 64]}, keypoints=32, dp_down_dims=[64, 128, 256],
+        dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False,
+        knn_args={"aloha": ("--policy.use_state_in_keys=false",)}, curve_eval_episodes=10, dp_equal_time=True,
     ),
     "gpu-full": Scale(
         tasks=tuple(TASKS), methods=ALL_METHODS, seeds=(0, 1, 2),
@@ -84,7 +109,7 @@ SCALES = {
         device="cuda",
     ),
     "tiny": Scale(
-        tasks=("pusht",), methods=("class_knn", "knn_random", "class_dp"), seeds=(0,), episodes={"pusht": 2},
+        tasks=("pusht",), methods=("class_knn", "knn_random", "class_dp", "oracle"), seeds=(0,), episodes={"pusht": 2},
         steps=2, dp_steps=2, evals=1, eval_episodes=1, batch_size=8, image=[32, 32], keypoints=8,
         dp_down_dims=[16, 32, 64], dp_inference_steps=2, max_episode_steps={"pusht": 8}, driver="random",
     ),
@@ -118,9 +143,47 @@ def dataset_for(task: str, scale: Scale, out: Path) -> tuple[str, Path]:
     n = scale.episodes.get(family, scale.episodes.get(task, 20))
     root = out / "datasets" / task
     repo_id = f"local/bench_{task}"
-    record(rec_task, root=root, repo_id=repo_id, num_episodes=n, seed=10_000, variant=variant,
-           max_steps=scale.max_episode_steps.get(family), driver=scale.driver, progress=False)  # fmt: skip
+    record(rec_task, root=root, repo_id=repo_id, num_episodes=n, seed=RECORD_SEED, variant=variant,
+           max_steps=scale.max_episode_steps.get(family), driver=scale.driver, progress=False,
+           image_size=scale.record_image.get(family), video=scale.video)  # fmt: skip
     return repo_id, root
+
+
+def oracle(task: str, scale: Scale, seed: int) -> tuple[float, float]:
+    """(success %, mean best reward) of the state-key kNN on the demonstrations the image methods train on."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    import imitability
+
+    family = task.split("_dyn")[0].split("_rand")[0]
+    name = TASKS[task][0]
+    state_task = imitability.make_task(name, ORACLE_EXPERT.get(scale.driver) if name == "pusht" else None)
+    demos = imitability.record_demos(state_task, scale.episodes[family], dart=0.0, seed=RECORD_SEED)
+    bank = imitability.OracleBank.build(demos, chunk=16)
+    tau = PAPER_TAU.get(family, (0.01, 0.02))[0]
+    rate, best = imitability.evaluate_oracle(
+        state_task, bank, scale.eval_episodes, k=64, tau=tau, n_action_steps=16, first_seed=EVAL_SEED + seed
+    )
+    return 100.0 * rate, best
+
+
+def dp_steps_for(seconds: float, task: str, scale: Scale, seed: int, repo_id: str, root: Path, out: Path,
+                 weights: str) -> int:  # fmt: skip
+    """Diffusion Policy steps that fit in `seconds`, from a short timing run's update + data time per step."""
+    probe = replace(scale, dp_steps=40, evals=1)
+    log = out / "dp_timing.log"
+    log.unlink(missing_ok=True)
+    timing_dir = out / "runs" / f"{task}-dp-timing"
+    shutil.rmtree(timing_dir, ignore_errors=True)
+    run(train_args("dp", task, probe, seed, repo_id, root, timing_dir, None, weights), log)
+    times = [float(a) + float(b) for a, b in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log.read_text())]
+    if len(times) < 2:
+        raise RuntimeError(f"no step timings (updt_s / data_s) in the DP timing run's log {log}")
+    per_step = sum(times[1:]) / (len(times) - 1)  # the first log line includes warm-up
+    return max(1, int(seconds / per_step))
+
+
+RECORD_SEED = 10_000  # demonstrations use seeds from here on
+EVAL_SEED = 1_000  # evaluation episodes use seeds EVAL_SEED + seed, + 1, ...
 
 
 def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, root: Path, run_dir: Path,
@@ -130,7 +193,9 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
     steps = scale.dp_steps if method in ("dp", "class_dp") else scale.steps
     if method in ("knn_random", "knn_imagenet"):
         steps = 1
-    save_freq = max(1, steps // scale.evals)
+    save_freq = max(
+        1, -(-steps // scale.evals)
+    )  # ceil: the last checkpoint is the final step, not one before it
     common = [
         f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", "--policy.push_to_hub=false",
         f"--policy.device={scale.device}", f"--batch_size={scale.batch_size}", f"--steps={steps}",
@@ -148,8 +213,9 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
             args[-1] = f"--policy.pretrained_backbone_weights={weights}"
         if method != "class_knn":
             args.append("--policy.optimizer_lr=0")  # the encoder never moves: kNN on the initial encoder
-        if scale.image:
-            args.append(f"--policy.resize_shape=[{scale.image[0]},{scale.image[1]}]")
+        if image := scale.image_for(family):
+            args.append(f"--policy.resize_shape=[{image[0]},{image[1]}]")
+        args += scale.knn_args.get(family, ())
         if scale.steps < 500:
             args.append(f"--policy.scheduler_warmup_steps={max(1, scale.steps // 10)}")
     else:
@@ -158,18 +224,21 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
             args += ["--policy.type=class_diffusion", f"--policy.encoder_path={encoder}"]
         else:
             args += ["--policy.type=diffusion", "--policy.noise_scheduler_type=DDIM", "--policy.n_obs_steps=1",
-                     "--policy.horizon=16", "--policy.n_action_steps=12", "--policy.use_group_norm=false",
+                     "--policy.horizon=16", "--policy.n_action_steps=12",
+                     # GroupNorm (DP's default) from scratch; BatchNorm only under ImageNet weights, as LeRobot requires
+                     f"--policy.use_group_norm={str(weights == 'null').lower()}",
                      f"--policy.pretrained_backbone_weights={weights}"]  # fmt: skip
-            if scale.image:
-                crop = [round(0.9 * x) for x in scale.image]
-                args += [f"--policy.resize_shape=[{scale.image[0]},{scale.image[1]}]",
+            if image := scale.image_for(family):
+                crop = [round(0.9 * x) for x in image]
+                args += [f"--policy.resize_shape=[{image[0]},{image[1]}]",
                          f"--policy.crop_shape=[{crop[0]},{crop[1]}]"]  # fmt: skip
         if scale.dp_down_dims:
             args.append(f"--policy.down_dims=[{','.join(map(str, scale.dp_down_dims))}]")
     return [str(BIN / "lerobot-train"), *args, *common]
 
 
-def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Path) -> tuple[float, float]:
+def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Path,
+             episodes: int | None = None) -> tuple[float, float]:  # fmt: skip
     """(success %, mean over episodes of the episode's max reward: Push-T's best goal coverage)."""
     family = task.split("_dyn")[0].split("_rand")[0]
     extra = (
@@ -177,10 +246,12 @@ def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Pat
         if family in scale.max_episode_steps
         else []
     )
+    if size := scale.record_image.get(family):  # render at the size the demonstrations were recorded at
+        extra += [f"--env.observation_height={size[0]}", f"--env.observation_width={size[1]}"]
     run([
         str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *TASKS[task][2], *extra,
-        f"--eval.n_episodes={scale.eval_episodes}", "--eval.batch_size=1", f"--policy.device={scale.device}",
-        f"--seed={1000 + seed}", f"--output_dir={out}",
+        f"--eval.n_episodes={episodes or scale.eval_episodes}", "--eval.batch_size=1",
+        f"--policy.device={scale.device}", f"--seed={EVAL_SEED + seed}", f"--output_dir={out}",
     ], log)  # fmt: skip
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     return float(overall["pc_success"]), float(overall["avg_max_reward"])
@@ -195,24 +266,43 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=None)
     parser.add_argument("--out-dir", type=Path, default=Path("outputs/benchmarks/success"))
     parser.add_argument("--device", default=None)
+    parser.add_argument("--steps", type=int, default=None, help="pretraining steps (default: the scale's)")
+    parser.add_argument(
+        "--evals", type=int, default=None, help="checkpoints evaluated (default: the scale's)"
+    )
+    parser.add_argument("--eval-episodes", type=int, default=None, help="episodes at the final checkpoint")
+    parser.add_argument("--dp-seconds", type=float, default=None,
+                        help="DP's wall-clock training budget (default: the time class_knn took in this run)")  # fmt: skip
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     scale = SCALES["tiny" if args.tiny else args.scale]
     scale = replace(scale, **{k: tuple(v) for k, v in (("tasks", args.tasks), ("methods", args.methods),
                                                          ("seeds", args.seeds)) if v})  # fmt: skip
-    if args.device:
-        scale = replace(scale, device=args.device)
+    overrides = {
+        "device": args.device,
+        "steps": args.steps,
+        "evals": args.evals,
+        "eval_episodes": args.eval_episodes,
+    }
+    scale = replace(scale, **{k: v for k, v in overrides.items() if v is not None})
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
     log = out / "commands.log"
     weights = "ResNet18_Weights.IMAGENET1K_V1" if imagenet_available() else "null"
     t0 = time.time()
     rows: list[dict] = []
+    task_minutes: dict[str, float] = {}
     for task in scale.tasks:
+        t_task = time.time()
         repo_id, root = dataset_for(task, scale, out)
         for seed in scale.seeds:
-            encoder = None
+            encoder, knn_seconds = None, args.dp_seconds
             for method in scale.methods:
+                if method == "oracle":
+                    succ, reward = oracle(task, scale, seed)
+                    rows.append({"task": task, "method": method, "seed": seed, "step": 0, "success": succ,
+                                 "max_reward": reward, "note": "state keys (imitability.py)"})  # fmt: skip
+                    continue
                 if method == "knn_imagenet" and weights == "null":
                     logger.info("skipping knn_imagenet: ImageNet weights cannot be fetched here")
                     rows.append({"task": task, "method": method, "seed": seed, "step": None, "success": None,
@@ -220,20 +310,32 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 run_dir = out / "runs" / f"{task}-{method}-s{seed}"
                 if run_dir.exists():
-                    import shutil
-
                     shutil.rmtree(run_dir)
                 if method == "class_dp":
                     if encoder is None:
                         raise RuntimeError("class_dp needs class_knn earlier in --methods (its encoder).")
-                run(train_args(method, task, scale, seed, repo_id, root, run_dir, encoder, weights), log)
+                run_scale, note = scale, ""
+                if method == "dp" and scale.dp_equal_time:
+                    if knn_seconds is None:
+                        raise RuntimeError("dp at equal wall-clock needs class_knn earlier in --methods "
+                                           "(or --dp-seconds).")  # fmt: skip
+                    steps = dp_steps_for(knn_seconds, task, scale, seed, repo_id, root, out, weights)
+                    run_scale, note = (
+                        replace(scale, dp_steps=steps),
+                        f"{steps} steps in {knn_seconds / 60:.0f} min; ",
+                    )
+                if method == "dp" and weights == "null":
+                    note += "random init (ImageNet unavailable)"
+                t_train = time.time()
+                run(train_args(method, task, run_scale, seed, repo_id, root, run_dir, encoder, weights), log)
+                if method == "class_knn" and args.dp_seconds is None:
+                    knn_seconds = time.time() - t_train
                 ckpts = sorted(p for p in (run_dir / "checkpoints").iterdir() if p.name != "last")
                 for ck in ckpts:
+                    final = ck == ckpts[-1]
+                    episodes = scale.eval_episodes if final else scale.curve_eval_episodes
                     succ, reward = evaluate(
-                        ck / "pretrained_model", task, scale, seed, run_dir / f"eval_{ck.name}", log
-                    )
-                    note = (
-                        "random init (ImageNet unavailable)" if method == "dp" and weights == "null" else ""
+                        ck / "pretrained_model", task, scale, seed, run_dir / f"eval_{ck.name}", log, episodes
                     )
                     rows.append({"task": task, "method": method, "seed": seed, "step": int(ck.name),
                                  "success": succ, "max_reward": reward, "note": note})  # fmt: skip
@@ -241,7 +343,10 @@ def main(argv: list[str] | None = None) -> int:
                     from lerobot_class.export import export_encoder
 
                     encoder = export_encoder(ckpts[-1] / "pretrained_model", run_dir / "encoder")
-    write_outputs(rows, scale, out, time.time() - t0)
+                write_outputs(rows, scale, out, time.time() - t0)  # a cut run keeps what it measured
+        task_minutes[task] = (time.time() - t_task) / 60
+        logger.info("%s took %.1f min", task, task_minutes[task])
+    write_outputs(rows, scale, out, time.time() - t0, task_minutes)
     print((out / "results.md").read_text())
     return 0
 
@@ -266,7 +371,9 @@ def summarize(rows: list[dict]) -> list[dict]:
     return out
 
 
-def write_outputs(rows: list[dict], scale: Scale, out: Path, seconds: float) -> None:
+def write_outputs(
+    rows: list[dict], scale: Scale, out: Path, seconds: float, task_minutes: dict[str, float] | None = None
+) -> None:
     with (out / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(
             f, fieldnames=["task", "method", "seed", "step", "success", "max_reward", "note"]
@@ -277,8 +384,14 @@ def write_outputs(rows: list[dict], scale: Scale, out: Path, seconds: float) -> 
     machine = f"{platform.machine()}, {os.cpu_count()} cores, device {scale.device}"
     lines = [
         f"Success rate (%), max over evaluation points / final, and the final checkpoint's mean per-episode max reward "
-        f"(Push-T: best goal coverage); {scale.eval_episodes} episodes per point, "
-        f"{len(scale.seeds)} seed(s); {machine}; {seconds / 60:.1f} min.",
+        f"(Push-T: best goal coverage); {scale.eval_episodes} episodes at the final "
+        f"checkpoint ({scale.curve_eval_episodes or scale.eval_episodes} at the earlier ones), "
+        f"{len(scale.seeds)} seed(s); {machine}; {seconds / 60:.1f} min"
+        + (
+            " (" + ", ".join(f"{t} {m:.0f} min" for t, m in task_minutes.items()) + ")."
+            if task_minutes
+            else "."
+        ),
         "",
         "| task | method | success max | success final | final max reward | note |",
         "|---|---|---:|---:|---:|---|",
@@ -303,6 +416,11 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.5), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         for method in ALL_METHODS:
+            if method == "oracle":  # one number, no training steps: a line
+                for r in rows:
+                    if r["task"] == task and r["method"] == method:
+                        ax.axhline(r["success"], ls="--", color="gray", label="oracle (state keys)")
+                continue
             pts = sorted((r["step"], r["success"]) for r in rows
                          if r["task"] == task and r["method"] == method and r["success"] is not None)  # fmt: skip
             if pts:

@@ -20,9 +20,13 @@ def test_success_benchmark_tiny(tmp_path):
                           capture_output=True, text=True, timeout=1200)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     rows = list(csv.DictReader((out / "results.csv").open()))
-    assert {r["method"] for r in rows} == {"class_knn", "knn_random", "class_dp"}
-    # Every row is what lerobot-eval itself wrote for that checkpoint (eval_info.json), not a made-up figure.
+    assert {r["method"] for r in rows} == {"class_knn", "knn_random", "class_dp", "oracle"}
+    (oracle,) = [r for r in rows if r["method"] == "oracle"]
+    assert 0.0 <= float(oracle["success"]) <= 100.0 and 0.0 <= float(oracle["max_reward"]) <= 1.0
+    # Every other row is what lerobot-eval itself wrote for that checkpoint (eval_info.json), not a made-up figure.
     for r in rows:
+        if r["method"] == "oracle":
+            continue
         run_dir = out / "runs" / f"{r['task']}-{r['method']}-s{r['seed']}"
         (eval_dir,) = [
             d for d in run_dir.glob("eval_*") if int(d.name.removeprefix("eval_")) == int(r["step"])
