@@ -76,6 +76,18 @@ def test_augment_random_crop_is_the_batched_crop_at_its_drawn_offsets():
     torch.testing.assert_close(aug(x, augment=False), x[:, :, 2:14, 2:14], rtol=0, atol=0)
 
 
+def test_acting_frames_of_another_size_are_resized_with_one_warning(caplog):
+    """An env rendering at another size than the training frames still works (resized), and says so once."""
+    aug = ImageAugment((16, 16), None, (12, 12), noise_std=0.0)
+    with caplog.at_level("WARNING", logger="lerobot_class.encoder"):
+        out = aug(torch.rand(2, 3, 32, 32), augment=False)
+        aug(torch.rand(2, 3, 32, 32), augment=False)
+        aug(torch.rand(2, 3, 16, 16), augment=False)  # the training size: nothing to say
+    assert out.shape == (2, 3, 12, 12)
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "32x32" in warnings[0] and "--env.observation_height=16" in warnings[0]
+
+
 # -------------------------------------------------------------------------------------------- bf16
 def cpuinfo_has_native_bf16() -> bool | None:
     """Independent reference: the kernel's CPU flags (None where /proc/cpuinfo is missing)."""
