@@ -49,17 +49,6 @@ def test_expert_solves_seeds(seed: int) -> None:
     assert np.median(jumps) < 25.0
 
 
-def test_target_depends_on_the_state_only() -> None:
-    """Two experts, one with a history and one fresh, give the same target in the same state (no memory)."""
-    env = gymnasium.make("gym_pusht/PushT-v0", obs_type="state")
-    env.reset(seed=4)
-    used = PushTFeedbackExpert()
-    for _ in range(25):
-        env.step(used.target(*read_pusht_state(env)).astype(np.float32))
-    agent, pose = read_pusht_state(env)
-    np.testing.assert_array_equal(used.target(agent, pose), PushTFeedbackExpert().target(agent, pose))
-
-
 def test_pose_error_is_mean_squared_displacement_of_the_t() -> None:
     """e = |d centroid|^2 + 2 (1 - cos d angle) rho^2 equals the mean squared displacement of the T's area."""
     rng = np.random.default_rng(0)

@@ -9,7 +9,13 @@ import pytest
 
 gym_pusht = pytest.importorskip("gym_pusht")
 
-from lerobot_class.demos.pusht_feedback import COG, MOMENT, RHO2, read_pusht_state  # noqa: E402
+from lerobot_class.demos.pusht_feedback import (  # noqa: E402
+    COG,
+    MOMENT,
+    RHO2,
+    PushTFeedbackExpert,
+    read_pusht_state,
+)
 from lerobot_class.demos.pusht_smooth import (  # noqa: E402
     FACE_ARM,
     FACE_INWARD,
@@ -72,15 +78,16 @@ def test_body_error_is_zero_at_the_goal_and_wraps() -> None:
     assert -np.pi <= body_error(np.array([256.0, 256.0, np.pi / 4 + 3.0 * np.pi]))[1] < np.pi
 
 
-def test_target_depends_on_the_state_only() -> None:
-    """An expert with a history and a fresh one give the same target in the same state."""
+@pytest.mark.parametrize("expert_cls", [PushTSmoothExpert, PushTFeedbackExpert])
+def test_target_depends_on_the_state_only(expert_cls) -> None:
+    """An expert with a history and a fresh one give the same target in the same state (both memoryless)."""
     env = gymnasium.make("gym_pusht/PushT-v0", obs_type="state")
     env.reset(seed=4)
-    used = PushTSmoothExpert()
+    used = expert_cls()
     for _ in range(25):
         env.step(used.target(*read_pusht_state(env)).astype(np.float32))
     agent, pose = read_pusht_state(env)
-    np.testing.assert_array_equal(used.target(agent, pose), PushTSmoothExpert().target(agent, pose))
+    np.testing.assert_array_equal(used.target(agent, pose), expert_cls().target(agent, pose))
 
 
 def test_target_is_continuous_in_the_state_on_most_states() -> None:
