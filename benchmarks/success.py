@@ -163,7 +163,7 @@ def oracle(task: str, scale: Scale, seed: int) -> tuple[float, float]:
     rate, best = imitability.evaluate_oracle(
         state_task, bank, scale.eval_episodes, k=64, tau=tau, n_action_steps=16, first_seed=EVAL_SEED + seed
     )
-    return 100.0 * rate, best
+    return 100.0 * rate, best * state_task.reward_scale  # in the env's reward units, as lerobot-eval reports
 
 
 def dp_steps_for(seconds: float, task: str, scale: Scale, seed: int, repo_id: str, root: Path, out: Path,
@@ -302,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
                     succ, reward = oracle(task, scale, seed)
                     rows.append({"task": task, "method": method, "seed": seed, "step": 0, "success": succ,
                                  "max_reward": reward, "note": "state keys (imitability.py)"})  # fmt: skip
+                    write_outputs(rows, scale, out, time.time() - t0)
                     continue
                 if method == "knn_imagenet" and weights == "null":
                     logger.info("skipping knn_imagenet: ImageNet weights cannot be fetched here")
