@@ -87,7 +87,7 @@ TASKS = {
 }
 ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "oracle")
 # Push-T recording driver -> the imitability benchmark's expert of the same demonstrations.
-ORACLE_EXPERT = {"expert": "planner", "feedback": "feedback", "smooth": "smooth"}
+ORACLE_EXPERT = {"expert": "smooth", "smooth": "smooth", "planner": "planner", "feedback": "feedback"}
 
 SCALES = {
     "cpu-small": Scale(

@@ -56,7 +56,8 @@ class RecordConfig:
     task: str = "pusht"
     # Heterogeneous variant of the task: rand_color (pusht) or dyn_cam (aloha_transfer_cube, fetch_push).
     variant: str | None = None
-    # expert, random (smoke-test data), or a task's other driver (pusht: smooth, smooth_dart, feedback, feedback_dart).
+    # expert (pusht: the smooth expert), random (smoke-test data), or a task's other driver
+    # (pusht: smooth_dart, planner, feedback, feedback_dart).
     driver: str = "expert"
     # Episode k uses the k-th seed tried from this one on (failed expert episodes are dropped).
     seed: int = 0

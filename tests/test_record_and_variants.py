@@ -149,3 +149,15 @@ def test_smooth_expert_records_successful_demonstrations(tmp_path, driver):
     ds = LeRobotDataset(f"local/{driver}", root=root)
     assert ds.meta.total_episodes == 2 and ds.meta.total_frames < 2 * 300
     assert json.loads((root / "meta" / "class_record.json").read_text())["driver"] == driver
+
+
+def test_pusht_default_expert_is_the_smooth_expert(tmp_path):
+    """`record --task=pusht` (driver `expert`) records what `--driver=smooth` records; the planner is opt-in."""
+    actions = {}
+    for driver in ("expert", "smooth"):
+        root = tmp_path / driver
+        record("pusht", root=root, repo_id=f"local/{driver}", num_episodes=1, seed=0, driver=driver,
+               progress=False, video=False)  # fmt: skip
+        actions[driver] = LeRobotDataset(f"local/{driver}", root=root).hf_dataset["action"]
+    assert len(actions["expert"]) == len(actions["smooth"])
+    assert all(np.array_equal(a, b) for a, b in zip(actions["expert"], actions["smooth"], strict=True))

@@ -136,6 +136,8 @@ class RandomWalkDriver(Driver):
 
 # ------------------------------------------------------------------------------------------ Push-T
 class PushTExpertDriver(Driver):
+    """`--driver=planner`: the search planner of `pusht_expert` (exact, but not imitable by retrieval)."""
+
     def reset(self, env: gym.Env, seed: int) -> dict:
         from .pusht_expert import PushTExpert
 
@@ -223,8 +225,11 @@ PUSHT = TaskSpec(
     },
     make_env=_make_pusht,
     to_frame=_pusht_frame,
-    expert=PushTExpertDriver,
+    # The smooth expert is the default: its targets are a function of the state, so a retrieval policy can
+    # imitate it (benchmarks/imitability.py); the search planner's winner flips between near-identical states.
+    expert=partial(PushTStateExpertDriver, expert="smooth"),
     other_drivers={
+        "planner": PushTExpertDriver,
         "feedback": PushTStateExpertDriver,
         "feedback_dart": partial(PushTStateExpertDriver, dart_std=PUSHT_DART_STD),
         "smooth": partial(PushTStateExpertDriver, expert="smooth"),
