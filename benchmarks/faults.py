@@ -162,7 +162,7 @@ def make_checkpoint(out: Path, data_root: Path, repo_id: str, seed: int) -> None
     cfg.input_features = {k: ft for k, ft in features.items() if k not in cfg.output_features}
     policy = ClassKnnPolicy(cfg, dataset_stats=meta.stats).eval()
     pre, post = make_class_knn_pre_post_processors(cfg, meta.stats)
-    policy.refresh_bank(bank_dataset(repo_id, str(data_root), meta.fps, cfg.chunk_size), pre, progress=False)
+    policy.refresh_bank(bank_dataset(repo_id, str(data_root), cfg.chunk_size), pre, progress=False)
     for saver in (policy, pre, post):
         saver.save_pretrained(out)
 

@@ -11,6 +11,7 @@ import logging
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION
@@ -20,15 +21,43 @@ from tqdm.auto import tqdm
 logger = logging.getLogger(__name__)
 
 
-def bank_dataset(repo_id: str, root: str | None, fps: int, chunk_size: int) -> LeRobotDataset:
+class BankFrames(torch.utils.data.Dataset):
+    """The dataset's single frames, each with its next `chunk_size` actions and their `action_is_pad` flags.
+
+    The chunks are gathered from the action column held in memory, padded as LeRobot's delta timestamps pad
+    them (the episode's last action repeated past its end): on a CPU bank build, LeRobot's per-frame query of
+    the 16 future actions was 54 % of the time (Push-T, 28k frames, 64x64).
+    """
+
+    def __init__(self, frames: LeRobotDataset, chunk_size: int):
+        self.frames = frames
+        cols = frames.hf_dataset.with_format("numpy", columns=[ACTION, "episode_index"])[:]
+        self.actions = torch.from_numpy(np.stack(cols[ACTION]).astype(np.float32))
+        episode = np.asarray(cols["episode_index"])
+        ends = np.append(np.flatnonzero(np.diff(episode)), len(episode) - 1)  # episodes are contiguous
+        self.last = torch.from_numpy(ends[np.searchsorted(ends, np.arange(len(episode)))])
+        self.offsets = torch.arange(chunk_size)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        item = self.frames[i]
+        rows = i + self.offsets
+        item[ACTION] = self.actions[rows.clamp(max=int(self.last[i]))]
+        item[f"{ACTION}_is_pad"] = rows > self.last[i]
+        return item
+
+
+def bank_dataset(repo_id: str, root: str | None, chunk_size: int) -> BankFrames:
     """The dataset as the bank reads it: single observation frames and the next `chunk_size` actions."""
-    return LeRobotDataset(repo_id, root=root, delta_timestamps={ACTION: [t / fps for t in range(chunk_size)]})
+    return BankFrames(LeRobotDataset(repo_id, root=root), chunk_size)
 
 
 @torch.no_grad()
 def build_bank(
     embed: Callable[[dict[str, Tensor]], Tensor],
-    dataset: LeRobotDataset,
+    dataset: torch.utils.data.Dataset,
     preprocessor: Callable[[dict[str, Any]], dict[str, Any]],
     batch_size: int = 64,
     num_workers: int = 0,

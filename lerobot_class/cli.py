@@ -374,7 +374,7 @@ def run_bank(cfg: BankConfig) -> int:
         raise SystemExit(
             "Give --policy.path (a class_knn checkpoint) or --policy.encoder_path (an exported encoder)."
         )
-    dataset = bank_dataset(cfg.dataset.repo_id, cfg.dataset.root, meta.fps, policy.config.chunk_size)
+    dataset = bank_dataset(cfg.dataset.repo_id, cfg.dataset.root, policy.config.chunk_size)
     policy.refresh_bank(dataset=dataset, preprocessor=pre)
     out = Path(cfg.output_dir) if cfg.output_dir else Path(cfg.policy.path)
     save_policy_atomically(policy, out, pre, post)

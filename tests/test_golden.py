@@ -94,7 +94,7 @@ def test_bank_rebuilt_from_the_dataset_matches_the_checkpoint(golden):
 
     mk, policy, pre, _, _ = golden
     stored_keys, stored_chunks = policy.bank_keys.clone(), policy.bank_chunks.clone()
-    dataset = bank_dataset(mk.REPO_ID, str(GOLDEN / "dataset"), mk.FPS, policy.config.chunk_size)
+    dataset = bank_dataset(mk.REPO_ID, str(GOLDEN / "dataset"), policy.config.chunk_size)
     policy.refresh_bank(dataset, pre, progress=False)
     torch.testing.assert_close(policy.bank_keys, stored_keys, rtol=0, atol=ATOL)
     torch.testing.assert_close(policy.bank_chunks, stored_chunks, rtol=0, atol=ATOL)

@@ -119,7 +119,7 @@ def main() -> None:
     cfg = golden_config(meta)
     policy = ClassKnnPolicy(cfg, dataset_stats=meta.stats).eval()
     pre, post = make_class_knn_pre_post_processors(cfg, meta.stats)
-    policy.refresh_bank(bank_dataset(REPO_ID, str(data_root), FPS, cfg.chunk_size), pre, progress=False)
+    policy.refresh_bank(bank_dataset(REPO_ID, str(data_root), cfg.chunk_size), pre, progress=False)
     policy.save_pretrained(ckpt)
     pre.save_pretrained(ckpt)
     post.save_pretrained(ckpt)
