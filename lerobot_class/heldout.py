@@ -7,6 +7,7 @@ episodes' frames as queries against a bank of the other episodes tells whether t
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -15,6 +16,8 @@ import torch
 from torch import Tensor
 
 from .retrieval import knn_action_chunk
+
+logger = logging.getLogger(__name__)
 
 HELDOUT_FILE = "heldout_retrieval.json"
 
@@ -82,3 +85,63 @@ def heldout_retrieval_error(
         "n_bank": len(bank_keys),
         "heldout_episodes": [int(e) for e in held],
     }
+
+
+def heldout_skip_reason(bank_rows: int, frame_index: np.ndarray, episode_index: np.ndarray) -> str | None:
+    """Why the metric cannot be computed from this bank (None when it can).
+
+    The bank must be the training dataset's frames in dataset order (row i = frame i), so that its rows can
+    be split by episode, and there must be two episodes at least (queries and a bank).
+    """
+    n = bank_rows
+    if len(frame_index) != n or not np.array_equal(frame_index, np.arange(n)):
+        return f"the bank ({n} rows) is not the training dataset's frames in dataset order."
+    if len(np.unique(episode_index)) < 2:
+        return (
+            "the dataset has a single episode (it needs queries and a bank from different episodes). "
+            "Set --policy.heldout_fraction=0 to silence this."
+        )
+    return None
+
+
+def heldout_report(
+    trained: dict[str, Any],
+    untrained: dict[str, Any] | None,
+    *,
+    holdout_fraction: float,
+    k: int,
+    temperature: float,
+    ema_step: int | None,
+) -> dict[str, Any]:
+    """The JSON written next to a checkpoint: both figures of `heldout_retrieval_error` and their settings."""
+    return {
+        "metric": "normalised action-chunk error of the kNN prediction for held-out episodes' frames, "
+        "retrieved from a bank of the other episodes (chunk_mae: mean |error|, chunk_mse: mean error^2)",
+        "heldout_fraction": holdout_fraction,
+        "k_nn": k,
+        "tau_nn": temperature,
+        "ema_step": ema_step,
+        "trained": trained,
+        "untrained": untrained,
+    }
+
+
+def heldout_log_metrics(report: dict[str, Any]) -> dict[str, float]:
+    """The figures lerobot-train logs beside the loss: `heldout_chunk_err[_untrained]` (chunk MAE)."""
+    metrics = {"heldout_chunk_err": report["trained"]["chunk_mae"]}
+    if report["untrained"] is not None:
+        metrics["heldout_chunk_err_untrained"] = report["untrained"]["chunk_mae"]
+    return metrics
+
+
+def log_heldout_report(report: dict[str, Any]) -> None:
+    trained, untrained = report["trained"], report["untrained"]
+    logger.info(
+        "Held-out retrieval (%d query frames of episodes %s vs %d bank frames): chunk MAE %.4f trained, "
+        "%s untrained encoder",
+        trained["n_queries"],
+        trained["heldout_episodes"],
+        trained["n_bank"],
+        trained["chunk_mae"],
+        "n/a" if untrained is None else f"{untrained['chunk_mae']:.4f}",
+    )

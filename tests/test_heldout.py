@@ -11,7 +11,12 @@ import torch
 from conftest import preprocessed_batch, tiny_config
 
 from lerobot_class import ClassKnnConfig
-from lerobot_class.heldout import HELDOUT_FILE, heldout_episodes, heldout_retrieval_error
+from lerobot_class.heldout import (
+    HELDOUT_FILE,
+    heldout_episodes,
+    heldout_retrieval_error,
+    heldout_skip_reason,
+)
 
 
 def literal_heldout_error(keys, chunks, episode_index, held, k, tau):
@@ -103,6 +108,15 @@ def dataset_episode_index(repo_id, root) -> np.ndarray:
     cols = ds.hf_dataset.with_format("numpy", columns=["index", "episode_index"])[:]
     assert np.array_equal(cols["index"], np.arange(len(cols["index"])))
     return cols["episode_index"]
+
+
+def test_skip_reason_names_a_bank_out_of_dataset_order_or_a_single_episode():
+    """The metric splits bank rows by episode: it needs row i = frame i and two episodes at least."""
+    episodes = np.array([0, 0, 1, 1])
+    assert heldout_skip_reason(4, np.arange(4), episodes) is None
+    assert "dataset order" in heldout_skip_reason(4, np.array([0, 2, 1, 3]), episodes)
+    assert "dataset order" in heldout_skip_reason(3, np.arange(4), episodes)
+    assert "heldout_fraction=0" in heldout_skip_reason(4, np.arange(4), np.zeros(4, dtype=int))
 
 
 def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_meta, tmp_path):

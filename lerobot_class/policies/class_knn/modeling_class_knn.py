@@ -15,7 +15,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 from draccus.utils import DecodingError
@@ -28,7 +27,14 @@ from ...atomic import write_json
 from ...data import DatasetActions, check_video_files, load_dataset_pairs, pair_inputs
 from ...encoder import EmaCopy, ObservationEncoder, training_autocast
 from ...encoder_io import load_encoder_weights
-from ...heldout import HELDOUT_FILE, heldout_retrieval_error
+from ...heldout import (
+    HELDOUT_FILE,
+    heldout_log_metrics,
+    heldout_report,
+    heldout_retrieval_error,
+    heldout_skip_reason,
+    log_heldout_report,
+)
 from ...loss import soft_info_nce
 from ...pairs.lookup import PairLookup
 from ...retrieval import FaissBankIndex, knn_action_chunk
@@ -185,7 +191,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
             if self._dataset_meta is None:
                 raise RuntimeError("No dataset to build the bank from: pass one (see `lerobot-class bank`).")
             meta = self._dataset_meta
-            dataset = bank_dataset(meta.repo_id, meta.root, meta.fps, self.config.chunk_size)
+            dataset = bank_dataset(meta.repo_id, meta.root, self.config.chunk_size)
         if preprocessor is None:
             preprocessor, _ = make_class_knn_pre_post_processors(self.config, self._dataset_stats)
         device = self.bank_keys.device
@@ -226,58 +232,38 @@ class ClassKnnPolicy(PreTrainedPolicy):
         The bank was just re-encoded from the training dataset (rows in dataset order), so the trained
         figure costs one similarity search; the untrained one costs one extra encoding pass, once.
         """
-        frames = self._frames
+        frames, cfg = self._frames, self.config
         n = self.bank_keys.shape[0]
-        if frames is None or len(frames.index) != n or not np.array_equal(frames.index, np.arange(n)):
-            logger.warning(
-                "Held-out retrieval metric skipped: the bank (%d rows) is not the training dataset's frames "
-                "in dataset order.",
-                n,
-            )
-            return
-        if len(np.unique(frames.episode_index)) < 2:
-            logger.warning(
-                "Held-out retrieval metric skipped: the dataset has a single episode (it needs queries and "
-                "a bank from different episodes). Set --policy.heldout_fraction=0 to silence this."
-            )
-            return
-        cfg = self.config
-
-        def metric(keys: Tensor, chunks: Tensor) -> dict[str, Any]:
-            return heldout_retrieval_error(
-                keys, chunks, frames.episode_index, cfg.k_nn, cfg.tau_nn, cfg.heldout_fraction
-            )
-
-        trained = metric(self.bank_keys, self.bank_chunks)
-        if self._heldout_untrained is None and self._initial_encoder_state is not None:
-            self._heldout_untrained = metric(self._untrained_bank_keys(), self.bank_chunks)
-        untrained = self._heldout_untrained  # None if heldout_fraction was 0 when the policy was built
-        result = {
-            "metric": "normalised action-chunk error of the kNN prediction for held-out episodes' frames, "
-            "retrieved from a bank of the other episodes (chunk_mae: mean |error|, chunk_mse: mean error^2)",
-            "heldout_fraction": cfg.heldout_fraction,
-            "k_nn": cfg.k_nn,
-            "tau_nn": cfg.tau_nn,
-            "ema_step": int(self.ema.step) if self.ema is not None else None,
-            "trained": trained,
-            "untrained": untrained,
-        }
-        write_json(save_directory / HELDOUT_FILE, result)
-        self._heldout_log = {"heldout_chunk_err": trained["chunk_mae"]}
-        if untrained is not None:
-            self._heldout_log["heldout_chunk_err_untrained"] = untrained["chunk_mae"]
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
-            self._heldout_log = {}
-        logger.info(
-            "Held-out retrieval (%d query frames of episodes %s vs %d bank frames): chunk MAE %.4f trained, "
-            "%s untrained encoder",
-            trained["n_queries"],
-            trained["heldout_episodes"],
-            trained["n_bank"],
-            trained["chunk_mae"],
-            "n/a" if untrained is None else f"{untrained['chunk_mae']:.4f}",
+        why = (
+            "no training dataset"
+            if frames is None
+            else heldout_skip_reason(n, frames.index, frames.episode_index)
         )
+        if why is not None:
+            logger.warning("Held-out retrieval metric skipped: %s", why)
+            return
+
+        def metric(keys: Tensor) -> dict[str, Any]:
+            return heldout_retrieval_error(
+                keys, self.bank_chunks, frames.episode_index, cfg.k_nn, cfg.tau_nn, cfg.heldout_fraction
+            )
+
+        trained = metric(self.bank_keys)
+        if self._heldout_untrained is None and self._initial_encoder_state is not None:
+            self._heldout_untrained = metric(self._untrained_bank_keys())
+        report = heldout_report(
+            trained,
+            self._heldout_untrained,  # None if heldout_fraction was 0 when the policy was built
+            holdout_fraction=cfg.heldout_fraction,
+            k=cfg.k_nn,
+            temperature=cfg.tau_nn,
+            ema_step=int(self.ema.step) if self.ema is not None else None,
+        )
+        write_json(save_directory / HELDOUT_FILE, report)
+        # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        self._heldout_log = {} if distributed else heldout_log_metrics(report)
+        log_heldout_report(report)
 
     @torch.no_grad()
     def _untrained_bank_keys(self) -> Tensor:
@@ -298,7 +284,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
             p.grad = None
         encoder.load_state_dict(self._initial_encoder_state)
         meta = self._dataset_meta
-        dataset = bank_dataset(meta.repo_id, meta.root, meta.fps, self.config.chunk_size)
+        dataset = bank_dataset(meta.repo_id, meta.root, self.config.chunk_size)
         preprocessor, _ = make_class_knn_pre_post_processors(self.config, self._dataset_stats)
         with torch.random.fork_rng(devices=[]):  # the DataLoader draws a seed: keep training's RNG as is
             keys, _ = build_bank(
