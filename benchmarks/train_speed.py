@@ -12,6 +12,7 @@ The dataset is created here (LeRobotDataset.create, dtype "image", no video): a 
 disc following smooth random 2-D target actions and a per-episode block.
 
     python benchmarks/train_speed.py                       # 96x96 and the 64x64 preset, batch 128
+    python benchmarks/train_speed.py --preset 48 --quality-steps 0   # another preset size, speed only
     python benchmarks/train_speed.py --quick --out t.md    # seconds, tiny images
 """
 
@@ -37,6 +38,7 @@ VARIANTS = {  # name -> (train_bf16, channels_last, batched crop)
     "baseline": (False, False, False),
     "fp32+crop+CL": (False, True, True),
     "bf16+crop+CL": (True, True, True),
+    "bf16+crop (default)": (True, False, True),  # what ClassKnnConfig ships: channels_last off
 }
 
 
@@ -408,6 +410,7 @@ def main() -> None:
     parser.add_argument(
         "--quality-steps", type=int, help="pretraining steps of the fp32 vs bf16 runs (0: skip them)"
     )
+    parser.add_argument("--preset", type=int, help="the preset's square input size (default 64, quick 40)")
     parser.add_argument("--out", type=Path, help="also write the table (markdown) here")
     parser.add_argument(
         "--device", default="cpu", help="cpu (default) or cuda[:k]: policy, batches and steps on that device"
@@ -418,9 +421,9 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     setting = QUICK if args.quick else FULL
     setting.device = args.device
-    for name in ("batch_size", "steps", "quality_steps"):
+    for name, field in (("batch_size",) * 2, ("steps",) * 2, ("quality_steps",) * 2, ("preset", "preset_hw")):
         if getattr(args, name) is not None:
-            setattr(setting, name, getattr(args, name))
+            setattr(setting, field, getattr(args, name))
     with tempfile.TemporaryDirectory(prefix="train_speed_") as work:
         table = run(setting, Path(work), args.threads)
     print(table)
