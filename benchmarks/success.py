@@ -60,6 +60,9 @@ class Scale:
     record_image: dict[str, tuple[int, int]] = field(default_factory=dict)  # render size per task family
     video: bool = True  # False: PNG frames (a CPU training step decodes them in ms)
     knn_args: dict[str, tuple[str, ...]] = field(default_factory=dict)  # extra class_knn flags per family
+    # k_nn per family for the kNN methods and the oracle alike (default 64, the paper's). Push-T's smooth expert
+    # is multimodal at a state: averaging 64 neighbours stalls the agent (0 %), the nearest one does not.
+    k_nn: dict[str, int] = field(default_factory=dict)
     # Episodes at the checkpoints before the last (None: eval_episodes).
     curve_eval_episodes: int | None = None
     # DP trains for the wall-clock seconds class_knn took (its steps from a short timing run).
@@ -100,7 +103,8 @@ SCALES = {
         episodes={"aloha": 50, "pusht": 206}, steps=2000, dp_steps=0, evals=2, eval_episodes=50, batch_size=64,
         image={"aloha": [72, 96], "pusht": [64, 64]}, keypoints=32, dp_down_dims=[64, 128, 256],
         dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False,
-        knn_args={"aloha": ("--policy.use_state_in_keys=false",)}, curve_eval_episodes=10, dp_equal_time=True,
+        knn_args={"aloha": ("--policy.use_state_in_keys=false",)}, k_nn={"pusht": 1}, curve_eval_episodes=10,
+        dp_equal_time=True,
     ),
     "gpu-full": Scale(
         tasks=tuple(TASKS), methods=ALL_METHODS, seeds=(0, 1, 2),
@@ -161,7 +165,13 @@ def oracle(task: str, scale: Scale, seed: int) -> tuple[float, float]:
     bank = imitability.OracleBank.build(demos, chunk=16)
     tau = PAPER_TAU.get(family, (0.01, 0.02))[0]
     rate, best = imitability.evaluate_oracle(
-        state_task, bank, scale.eval_episodes, k=64, tau=tau, n_action_steps=16, first_seed=EVAL_SEED + seed
+        state_task,
+        bank,
+        scale.eval_episodes,
+        k=scale.k_nn.get(family, 64),
+        tau=tau,
+        n_action_steps=16,
+        first_seed=EVAL_SEED + seed,
     )
     return 100.0 * rate, best * state_task.reward_scale  # in the env's reward units, as lerobot-eval reports
 
@@ -216,6 +226,8 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
         if image := scale.image_for(family):
             args.append(f"--policy.resize_shape=[{image[0]},{image[1]}]")
         args += scale.knn_args.get(family, ())
+        if family in scale.k_nn:
+            args.append(f"--policy.k_nn={scale.k_nn[family]}")
         if scale.steps < 500:
             args.append(f"--policy.scheduler_warmup_steps={max(1, scale.steps // 10)}")
     else:
