@@ -18,6 +18,9 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from .data import read_dataset_actions
+from .pairs.windows import episode_ends
+
 logger = logging.getLogger(__name__)
 
 
@@ -31,11 +34,9 @@ class BankFrames(torch.utils.data.Dataset):
 
     def __init__(self, frames: LeRobotDataset, chunk_size: int):
         self.frames = frames
-        cols = frames.hf_dataset.with_format("numpy", columns=[ACTION, "episode_index"])[:]
-        self.actions = torch.from_numpy(np.stack(cols[ACTION]).astype(np.float32))
-        episode = np.asarray(cols["episode_index"])
-        ends = np.append(np.flatnonzero(np.diff(episode)), len(episode) - 1)  # episodes are contiguous
-        self.last = torch.from_numpy(ends[np.searchsorted(ends, np.arange(len(episode)))])
+        actions = read_dataset_actions(frames.root)  # checks that every episode is one run in time order
+        self.actions = torch.from_numpy(actions.action.astype(np.float32))
+        self.last = torch.from_numpy(episode_ends(actions.episode_index))
         self.offsets = torch.arange(chunk_size)
 
     def __len__(self) -> int:

@@ -49,15 +49,18 @@ def episode_starts(episode_index: np.ndarray) -> np.ndarray:
     return np.repeat(run_starts, lengths)
 
 
+def episode_ends(episode_index: np.ndarray) -> np.ndarray:
+    """Row of each frame's episode end (its last frame); errors like `episode_starts`."""
+    # The last row of a frame's episode is the start row of the same episode seen from the end.
+    return len(episode_index) - 1 - episode_starts(np.asarray(episode_index)[::-1])[::-1]
+
+
 def window_rows(episode_index: np.ndarray, horizon: int) -> np.ndarray:
     """(N, horizon) row indices of each frame's future window, the episode's last row repeated at its end."""
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}.")
-    n = len(episode_index)
-    # The last row of a frame's episode is the start row of the same episode seen from the end.
-    ends = n - 1 - episode_starts(np.asarray(episode_index)[::-1])[::-1]
-    rows = np.arange(n)[:, None] + np.arange(horizon)[None, :]
-    return np.minimum(rows, ends[:, None])
+    rows = np.arange(len(episode_index))[:, None] + np.arange(horizon)[None, :]
+    return np.minimum(rows, episode_ends(episode_index)[:, None])
 
 
 def action_windows(
