@@ -93,9 +93,8 @@ def heldout_skip_reason(bank_rows: int, frame_index: np.ndarray, episode_index: 
     The bank must be the training dataset's frames in dataset order (row i = frame i), so that its rows can
     be split by episode, and there must be two episodes at least (queries and a bank).
     """
-    n = bank_rows
-    if len(frame_index) != n or not np.array_equal(frame_index, np.arange(n)):
-        return f"the bank ({n} rows) is not the training dataset's frames in dataset order."
+    if len(frame_index) != bank_rows or not np.array_equal(frame_index, np.arange(bank_rows)):
+        return f"the bank ({bank_rows} rows) is not the training dataset's frames in dataset order."
     if len(np.unique(episode_index)) < 2:
         return (
             "the dataset has a single episode (it needs queries and a bank from different episodes). "
