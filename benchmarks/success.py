@@ -122,7 +122,7 @@ SCALES = {
 
 def run(cmd: list[str], log: Path) -> None:
     logger.info("$ %s", " ".join(cmd))
-    env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1"), "MUJOCO_GL": "egl"}
+    env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
     with log.open("a") as f:
         proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
     if proc.returncode != 0:
@@ -270,6 +270,9 @@ def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Pat
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Headless MuJoCo for the in-process recording (Aloha, Fetch) and the lerobot-train / lerobot-eval runs it
+    # starts, as the lerobot-class CLI does: without a backend, recording fails with "gladLoadGL error".
+    os.environ.setdefault("MUJOCO_GL", "egl")
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scale", choices=sorted(SCALES), default="cpu-small")
     parser.add_argument("--tiny", action="store_true", help="smoke configuration (same as --scale tiny)")
