@@ -87,8 +87,10 @@ def test_bad_flags_are_named(argv, message):
         cli.main(argv)
 
 
-def test_record_renders_headless_without_a_gl_backend_set(tmp_path):
-    """`lerobot-class record` of a MuJoCo task works with MUJOCO_GL unset (it defaults to EGL, not a display)."""
+@pytest.mark.parametrize("entry", ["cli", "library"])
+def test_record_renders_headless_without_a_gl_backend_set(tmp_path, entry):
+    """Recording a MuJoCo task works with MUJOCO_GL unset (EGL, not a display), from `lerobot-class record`
+    and from `record()` called in-process (as benchmarks/success.py and the quickstart do)."""
     import json
     import os
     import subprocess
@@ -97,11 +99,14 @@ def test_record_renders_headless_without_a_gl_backend_set(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     env["HF_HUB_OFFLINE"] = "1"
     root = tmp_path / "aloha"
-    proc = subprocess.run(
-        [sys.executable, "-m", "lerobot_class.cli", "record", "--task=aloha_transfer_cube", "--driver=random",
-         "--dataset.repo_id=local/aloha", f"--dataset.root={root}", "--dataset.num_episodes=1", "--max_steps=3",
-         "--image_size=[48,64]", "--video=false"],
-        capture_output=True, text=True, env=env, timeout=300,
-    )  # fmt: skip
+    if entry == "cli":
+        cmd = [sys.executable, "-m", "lerobot_class.cli", "record", "--task=aloha_transfer_cube", "--driver=random",
+               "--dataset.repo_id=local/aloha", f"--dataset.root={root}", "--dataset.num_episodes=1",
+               "--max_steps=3", "--image_size=[48,64]", "--video=false"]  # fmt: skip
+    else:
+        cmd = [sys.executable, "-c", "from lerobot_class.demos.record import record; "
+               f"record('aloha_transfer_cube', root={str(root)!r}, repo_id='local/aloha', num_episodes=1, "
+               "driver='random', max_steps=3, image_size=(48, 64), video=False, progress=False)"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((root / "meta" / "info.json").read_text())["total_frames"] == 3

@@ -443,6 +443,9 @@ def record(
     """
     from lerobot.datasets import LeRobotDataset
 
+    # MuJoCo tasks (Aloha, Fetch) render headless unless the caller chose a backend: without one, dm_control
+    # picks a display backend and fails with an opaque "gladLoadGL error" on a machine without a display.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     default_spec = get_task(task, variant)
     spec = default_spec.with_image_size(image_size)
     if not video:
