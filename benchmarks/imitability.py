@@ -90,6 +90,16 @@ class PushTTask(StateTask):
             agent, c, s = keys[:, :2], keys[:, 4], keys[:, 5]
         return agent, np.arctan2(s, c)
 
+    def mirror_keys(self, keys: np.ndarray) -> np.ndarray:
+        """Keys (N, 6) of the mirror-twin states (`lerobot_class.demos.pusht_mirror`), in either key mode."""
+        from lerobot_class.demos.pusht_mirror import mirror_points
+
+        c, s = keys[:, 2 if self.key == "relative" else 4], keys[:, 3 if self.key == "relative" else 5]
+        turned = np.stack([s, c], 1)  # cos, sin of pi/2 - theta
+        if self.key == "relative":  # block xy, cos, sin, agent (u, v) in the block frame -> (-u, v)
+            return np.concatenate([mirror_points(keys[:, :2]), turned, -keys[:, 4:5], keys[:, 5:6]], 1)
+        return np.concatenate([mirror_points(keys[:, :2]), mirror_points(keys[:, 2:4]), turned], 1)
+
     def chunk_frame(self, mode: str) -> ChunkFrame | None:
         """`agent`: targets relative to the agent; `block`: that, turned into the block's frame; else None."""
         if mode == "absolute":
@@ -231,6 +241,16 @@ class Demos:
     def expert_success(self) -> float:
         return len(self.keys) / max(self.tried, 1)
 
+    def with_mirror_twins(self, task: PushTTask) -> Demos:
+        """Each demonstration followed by its Push-T mirror twin (the same `tried`: nothing new was recorded)."""
+        from lerobot_class.demos.pusht_mirror import mirror_points
+
+        keys, actions = [], []
+        for k, a in zip(self.keys, self.actions, strict=True):
+            keys += [k, task.mirror_keys(k)]
+            actions += [a, mirror_points(a)]
+        return Demos(keys, actions, self.tried, self.seconds)
+
 
 def record_demos(task: StateTask, n: int, dart: float, seed: int = 0, max_tries: int | None = None) -> Demos:
     """The first n successful expert episodes from `seed` on (failures are dropped, as the recorder does)."""
@@ -370,6 +390,8 @@ def main() -> None:
                    help="Push-T key: absolute state, or the block pose + the agent in the block's frame")  # fmt: skip
     p.add_argument("--chunks", default="absolute", choices=("absolute", "agent", "block"),
                    help="Push-T chunks: absolute targets, relative to the agent, or that in the block's frame")  # fmt: skip
+    p.add_argument("--mirror", action="store_true",
+                   help="Push-T: the bank also holds each demonstration's mirror twin (2N demonstrations)")  # fmt: skip
     args = p.parse_args()
     torch.set_num_threads(1)
     darts = [float(x) for x in args.dart.split(",")]
@@ -398,12 +420,15 @@ def main() -> None:
                 demos = record_demos(task, max(sizes), dart)
                 for n in sizes:
                     sub = Demos(demos.keys[:n], demos.actions[:n], demos.tried, demos.seconds)
+                    if args.mirror and isinstance(task, PushTTask):
+                        sub = sub.with_mirror_twins(task)
                     bank = OracleBank.build(sub, args.chunk, frame)
                     success, reward = evaluate_oracle(
                         task, bank, episodes, args.k, args.tau, args.n_action_steps
                     )
                     row = (
-                        task.name,
+                        task.name
+                        + (" + mirror twins" if args.mirror and isinstance(task, PushTTask) else ""),
                         len(sub.keys),
                         dart,
                         demos.expert_success,

@@ -1,8 +1,9 @@
 """`lerobot-class <command>`: the project's one console script, with LeRobot's flag conventions.
 
-Commands: `record` (scripted demonstrations), `pairs` (build/check the DTW pair cache ahead of training),
-`bank` (rebuild a checkpoint's kNN bank on any dataset), `export` (a standalone CLASS encoder), and
-`quickstart` (record -> lerobot-train -> lerobot-eval on a small embedded default).
+Commands: `record` (scripted demonstrations), `mirror` (a Push-T dataset doubled by its exact mirror
+twins), `pairs` (build/check the DTW pair cache ahead of training), `bank` (rebuild a checkpoint's kNN bank
+on any dataset), `export` (a standalone CLASS encoder), and `quickstart` (record -> lerobot-train ->
+lerobot-eval on a small embedded default).
 
 Every command takes dotted flags parsed by draccus from a dataclass config, as LeRobot's own scripts do
 (`--dataset.repo_id`, `--dataset.root`, `--policy.path`, `--output_dir`, ...), with one spelling per concept:
@@ -75,6 +76,16 @@ class RecordConfig:
             raise ValueError(
                 f"--image_size must be [height,width] of positive ints, got {list(self.image_size)}."
             )
+
+
+@dataclass
+class MirrorConfig:
+    """Double a Push-T dataset with its mirror twins (reflected across the goal's axis; exact for the task)."""
+
+    # The Push-T dataset to mirror (recorded here, or the Hub's lerobot/pusht).
+    dataset: DatasetArgs = field(default_factory=DatasetArgs)
+    # The new dataset: every episode followed by its twin. Default: <repo_id>_mirror under data/.
+    output: DatasetArgs = field(default_factory=DatasetArgs)
 
 
 @dataclass
@@ -252,6 +263,17 @@ def run_record(cfg: RecordConfig) -> int:
     return 0
 
 
+def run_mirror(cfg: MirrorConfig) -> int:
+    from .demos.pusht_mirror import mirror_dataset  # noqa: PLC0415
+
+    meta = dataset_metadata(cfg.dataset.repo_id, cfg.dataset.root)
+    repo_id = cfg.output.repo_id or f"{cfg.dataset.repo_id}_mirror"
+    root = cfg.output.root or str(Path("data") / repo_id.replace("/", "__"))
+    report = mirror_dataset(cfg.dataset.repo_id, meta.root, repo_id, root)
+    print(json.dumps({**report.__dict__, "root": str(report.root), "repo_id": repo_id}))
+    return 0
+
+
 def run_pairs(cfg: PairsConfig) -> int:
     """Build (or check) a dataset's pair cache: in one process, one shard of many, a merge, or via datatrove."""
     import numpy as np  # noqa: PLC0415
@@ -406,6 +428,7 @@ def run_quickstart(cfg: QuickstartConfig) -> int:
 
 COMMANDS: dict[str, tuple[type, Callable[..., int]]] = {
     "record": (RecordConfig, run_record),
+    "mirror": (MirrorConfig, run_mirror),
     "pairs": (PairsConfig, run_pairs),
     "bank": (BankConfig, run_bank),
     "export": (ExportConfig, run_export),
