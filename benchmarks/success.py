@@ -139,7 +139,8 @@ def imagenet_available() -> bool:
         return False
 
 
-def dataset_for(task: str, scale: Scale, out: Path) -> tuple[str, Path]:
+def dataset_for(task: str, scale: Scale, out: Path, mirror: bool = False) -> tuple[str, Path]:
+    """The task's recorded dataset (resumed if present); with `mirror` (Push-T), that doubled by its twins."""
     from lerobot_class.demos.record import record
 
     rec_task, variant, _ = TASKS[task]
@@ -150,11 +151,21 @@ def dataset_for(task: str, scale: Scale, out: Path) -> tuple[str, Path]:
     record(rec_task, root=root, repo_id=repo_id, num_episodes=n, seed=RECORD_SEED, variant=variant,
            max_steps=scale.max_episode_steps.get(family), driver=scale.driver, progress=False,
            image_size=scale.record_image.get(family), video=scale.video)  # fmt: skip
-    return repo_id, root
+    if not mirror:
+        return repo_id, root
+    from lerobot_class.demos.pusht_mirror import mirror_dataset
+
+    if rec_task != "pusht":
+        raise ValueError(f"--mirror is Push-T's symmetry; {task} has none.")
+    mirror_root = out / "datasets" / f"{task}_mirror"
+    if not mirror_root.exists():  # it appears whole or not at all
+        mirror_dataset(repo_id, root, f"{repo_id}_mirror", mirror_root, progress=False)
+    return f"{repo_id}_mirror", mirror_root
 
 
-def oracle(task: str, scale: Scale, seed: int) -> tuple[float, float]:
-    """(success %, mean best reward) of the state-key kNN on the demonstrations the image methods train on."""
+def oracle(task: str, scale: Scale, seed: int, mirror: bool = False) -> tuple[float, float]:
+    """(success %, mean best reward) of the state-key kNN on the demonstrations the image methods train on
+    (with `mirror`, also on their Push-T mirror twins, as the image methods then are)."""
     sys.path.insert(0, str(Path(__file__).parent))
     import imitability
 
@@ -162,6 +173,8 @@ def oracle(task: str, scale: Scale, seed: int) -> tuple[float, float]:
     name = TASKS[task][0]
     state_task = imitability.make_task(name, ORACLE_EXPERT.get(scale.driver) if name == "pusht" else None)
     demos = imitability.record_demos(state_task, scale.episodes[family], dart=0.0, seed=RECORD_SEED)
+    if mirror:
+        demos = demos.with_mirror_twins(state_task)
     bank = imitability.OracleBank.build(demos, chunk=16)
     tau = PAPER_TAU.get(family, (0.01, 0.02))[0]
     rate, best = imitability.evaluate_oracle(
@@ -286,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
         "--evals", type=int, default=None, help="checkpoints evaluated (default: the scale's)"
     )
     parser.add_argument("--eval-episodes", type=int, default=None, help="episodes at the final checkpoint")
+    parser.add_argument("--mirror", action="store_true",
+                        help="Push-T: every method learns from the demonstrations and their mirror twins")  # fmt: skip
     parser.add_argument("--dp-seconds", type=float, default=None,
                         help="DP's wall-clock training budget (default: the time class_knn took in this run)")  # fmt: skip
     args = parser.parse_args(argv)
@@ -309,14 +324,15 @@ def main(argv: list[str] | None = None) -> int:
     task_minutes: dict[str, float] = {}
     for task in scale.tasks:
         t_task = time.time()
-        repo_id, root = dataset_for(task, scale, out)
+        repo_id, root = dataset_for(task, scale, out, args.mirror)
         for seed in scale.seeds:
             encoder, knn_seconds = None, args.dp_seconds
             for method in scale.methods:
                 if method == "oracle":
-                    succ, reward = oracle(task, scale, seed)
+                    succ, reward = oracle(task, scale, seed, args.mirror)
+                    note = "state keys (imitability.py)" + ("; mirror twins" if args.mirror else "")
                     rows.append({"task": task, "method": method, "seed": seed, "step": 0, "success": succ,
-                                 "max_reward": reward, "note": "state keys (imitability.py)"})  # fmt: skip
+                                 "max_reward": reward, "note": note})  # fmt: skip
                     write_outputs(rows, scale, out, time.time() - t0)
                     continue
                 if method == "knn_imagenet" and weights == "null":
@@ -330,16 +346,14 @@ def main(argv: list[str] | None = None) -> int:
                 if method == "class_dp":
                     if encoder is None:
                         raise RuntimeError("class_dp needs class_knn earlier in --methods (its encoder).")
-                run_scale, note = scale, ""
+                run_scale, note = scale, ("mirror twins; " if args.mirror else "")
                 if method == "dp" and scale.dp_equal_time:
                     if knn_seconds is None:
                         raise RuntimeError("dp at equal wall-clock needs class_knn earlier in --methods "
                                            "(or --dp-seconds).")  # fmt: skip
                     steps = dp_steps_for(knn_seconds, task, scale, seed, repo_id, root, out, weights)
-                    run_scale, note = (
-                        replace(scale, dp_steps=steps),
-                        f"{steps} steps in {knn_seconds / 60:.0f} min; ",
-                    )
+                    run_scale = replace(scale, dp_steps=steps)
+                    note += f"{steps} steps in {knn_seconds / 60:.0f} min; "
                 if method == "dp" and weights == "null":
                     note += "random init (ImageNet unavailable)"
                 t_train = time.time()

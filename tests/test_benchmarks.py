@@ -15,12 +15,28 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_success_benchmark_tiny(tmp_path):
+    """The whole protocol at a tiny size, on Push-T doubled by its mirror twins (`--mirror`): every method reads
+    the doubled dataset, the oracle's bank holds the twins too, and the table says so."""
     out = tmp_path / "success"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "success.py"), "--tiny", f"--out-dir={out}"],
-                          capture_output=True, text=True, timeout=1200)  # fmt: skip
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "success.py"), "--tiny", "--mirror",
+                           f"--out-dir={out}"], capture_output=True, text=True, timeout=1200)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {r["method"] for r in rows} == {"class_knn", "knn_random", "class_dp", "oracle"}
+    assert all("mirror twins" in r["note"] for r in rows)
+    info = json.loads((out / "datasets" / "pusht_mirror" / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 4  # the tiny scale's 2 demonstrations and their twins
+    for method in ("class_knn", "knn_random", "class_dp"):
+        cfg = (
+            out
+            / "runs"
+            / f"pusht-{method}-s0"
+            / "checkpoints"
+            / "last"
+            / "pretrained_model"
+            / "train_config.json"
+        )
+        assert json.loads(cfg.read_text())["dataset"]["repo_id"] == "local/bench_pusht_mirror", method
     (oracle,) = [r for r in rows if r["method"] == "oracle"]
     assert 0.0 <= float(oracle["success"]) <= 100.0 and 0.0 <= float(oracle["max_reward"]) <= 1.0
     # Every other row is what lerobot-eval itself wrote for that checkpoint (eval_info.json), not a made-up figure.
