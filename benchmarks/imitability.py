@@ -15,6 +15,10 @@ DART (`--dart`): the executed action is the expert's plus Gaussian noise, the re
 expert's clean action; only for experts that can label any state (the Push-T feedback and smooth experts, Aloha's
 open-loop plan cannot).
 
+Mirror twins (`--mirror`, Push-T): the bank also holds every demonstration reflected across the goal's axis
+(`lerobot_class.demos.pusht_mirror`, what `lerobot-class mirror` does to a dataset): 2N demonstrations from N
+recordings.
+
     python benchmarks/imitability.py                      # the README table
     python benchmarks/imitability.py --quick              # seconds: a smoke run
     python benchmarks/imitability.py --tasks pusht --pusht-experts feedback --demos 50 --dart 0,4
