@@ -75,7 +75,7 @@ def test_flags_parse_into_the_config():
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["nonsense"], "Unknown command 'nonsense'; valid commands: record, pairs"),
+        (["nonsense"], "Unknown command 'nonsense'; valid commands: record, mirror, pairs"),
         (["record", "--image_size=[0,160]"], "--image_size must be"),
         (["pairs", "--num_shards=many"], "num_shards"),
         (["export"], "--policy.path is required"),
