@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -479,9 +478,6 @@ def _culprit(config_class: type, argv: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True)
-    # MuJoCo (Aloha, Fetch) renders headless unless the user chose a backend: without one, recording fails
-    # with an opaque "gladLoadGL error" on a machine without a display.
-    os.environ.setdefault("MUJOCO_GL", "egl")
     run, cfg = parse(list(sys.argv[1:] if argv is None else argv))
     return run(cfg)
 
