@@ -206,17 +206,20 @@ def replace_folder(src: str | Path, dest: str | Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_folder(dest: str | Path, keep_other_files: bool = False) -> Iterator[Path]:
+def atomic_folder(dest: str | Path, keep_other_files: bool = False, create: bool = True) -> Iterator[Path]:
     """Yield an empty temporary sibling folder; when the block succeeds it replaces `dest` whole.
 
     With `keep_other_files`, entries of the old `dest` that the block did not write are copied into the new
-    folder first (e.g. a checkpoint's train_config.json when only the weights are rewritten).
+    folder first (e.g. a checkpoint's train_config.json when only the weights are rewritten). With
+    `create=False` the yielded path does not exist yet, for writers that insist on making their own root
+    (`LeRobotDataset.create`); the block must leave a folder there.
     """
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
     clean_abandoned(dest)
     tmp = _sibling(dest, _TMP)
-    tmp.mkdir()
+    if create:
+        tmp.mkdir()
     try:
         yield tmp
         if keep_other_files and dest.is_dir():

@@ -101,6 +101,25 @@ def test_fallback_swap_cut_short_is_put_back(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
 
 
+def test_unborn_folder_for_writers_that_make_their_own_root(tmp_path):
+    """create=False hands out a path that does not exist yet (LeRobotDataset.create refuses an existing root);
+    the folder the block makes there replaces dest, and a failing block leaves dest and no sibling behind."""
+    dest = tmp_path / "dataset"
+    dest.mkdir()
+    (dest / "old").write_text("old")
+    with pytest.raises(RuntimeError), atomic.atomic_folder(dest, create=False) as tmp:
+        assert not tmp.exists()
+        tmp.mkdir()
+        (tmp / "half").write_text("half")
+        raise RuntimeError("writer died")
+    assert [p.name for p in tmp_path.iterdir()] == ["dataset"] and [p.name for p in dest.iterdir()] == ["old"]
+    with atomic.atomic_folder(dest, create=False) as tmp:
+        assert not tmp.exists()
+        tmp.mkdir()
+        (tmp / "new").write_text("new")
+    assert [p.name for p in tmp_path.iterdir()] == ["dataset"] and [p.name for p in dest.iterdir()] == ["new"]
+
+
 # ------------------------------------------------------------------------------- torn recordings
 KW = dict(repo_id="local/rec", seed=5, driver="random", max_steps=8, progress=False)
 

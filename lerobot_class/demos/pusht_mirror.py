@@ -15,14 +15,13 @@ space, where the map is an anti-transpose (gym_pusht draws x to the right and y 
 from __future__ import annotations
 
 import logging
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..atomic import replace_folder, temp_sibling
+from ..atomic import atomic_folder
 
 logger = logging.getLogger(__name__)
 
@@ -112,7 +111,7 @@ def mirror_dataset(
     from lerobot.datasets import LeRobotDataset
     from lerobot.utils.constants import DEFAULT_FEATURES
 
-    from .record import _save_episode
+    from .record import save_episode
 
     out_root = Path(out_root)
     if out_root.exists():
@@ -129,8 +128,7 @@ def mirror_dataset(
     }
     keys = list(features)
     bounds = list(zip(meta.episodes["dataset_from_index"], meta.episodes["dataset_to_index"], strict=True))
-    tmp = temp_sibling(out_root)
-    try:
+    with atomic_folder(out_root, create=False) as tmp:
         out = LeRobotDataset.create(
             out_repo_id,
             fps=meta.fps,
@@ -144,14 +142,10 @@ def mirror_dataset(
             items = [source[i] for i in range(int(start), int(stop))]
             frames = [{k: _to_numpy(item[k], k in cameras) for k in keys} for item in items]
             task = items[0]["task"]
-            _save_episode(out, frames, task)
-            _save_episode(out, [mirror_frame(f, cameras) for f in frames], task)
+            save_episode(out, frames, task)
+            save_episode(out, [mirror_frame(f, cameras) for f in frames], task)
             frames_written += 2 * len(frames)
         out.finalize()
-        replace_folder(tmp, out_root)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     logger.info(
         "Mirrored %d episodes of %s into %s (%d episodes)", len(bounds), root, out_root, 2 * len(bounds)
     )

@@ -27,11 +27,10 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..atomic import (
+    atomic_folder,
     clean_abandoned,
     fsync_dir,
     fsync_tree,
-    replace_folder,
-    temp_sibling,
     write_json,
     write_text,
 )
@@ -549,7 +548,7 @@ def _run_episode(
     return frames, success
 
 
-def _save_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> None:
+def save_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> None:
     """Add and save one whole episode; on failure (e.g. a full disk) its partial buffer is discarded."""
     try:
         for frame in frames:
@@ -579,7 +578,7 @@ def restore_normal_scheduling() -> None:
 def _commit_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> None:
     """Save one episode and make it durable: finalize() closes its data file and writes its meta/episodes row
     (the commit point: that row is written last), then everything it wrote is fsynced."""
-    _save_episode(dataset, frames, task)
+    save_episode(dataset, frames, task)
     dataset.finalize()
     meta, root = dataset.meta, Path(dataset.root)
     ep = {k: (v[0] if isinstance(v, list) else v) for k, v in (meta.latest_episode or {}).items()}
@@ -645,8 +644,7 @@ def _start_root(root: Path, repo_id: str, spec: TaskSpec, state: RecordState) ->
     """An empty dataset + sidecar, built beside `root` and swapped in whole (a kill leaves no half root)."""
     from lerobot.datasets import LeRobotDataset
 
-    tmp = temp_sibling(root)
-    try:
+    with atomic_folder(root, create=False) as tmp:
         dataset = LeRobotDataset.create(
             repo_id,
             fps=spec.fps,
@@ -657,10 +655,6 @@ def _start_root(root: Path, repo_id: str, spec: TaskSpec, state: RecordState) ->
         )
         dataset.finalize()
         write_json(tmp / SIDECAR, asdict(state))
-        replace_folder(tmp, root)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _snapshot_committed(root: Path) -> None:
