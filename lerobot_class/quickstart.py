@@ -35,12 +35,15 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    # 100 FetchPush demos are ~2.5k frames (the expert succeeds in ~25 steps); 64x64 bf16 keeps a step ~0.2 s,
-    # PNG frames keep data loading out of it. Keys are the image features alone: with the gripper state in the
-    # key, retrieval follows the gripper and ignores the block and goal (25 % vs 15 % success measured here).
+    # 100 FetchPush demos are ~2.5k frames (the expert succeeds in ~25 steps); 64x64 bf16 keeps a step ~0.2 s
+    # (~1 s in fp32 on a CPU without bf16), PNG frames keep data loading out of it. Keys are the image features
+    # alone: with the gripper state in the key, retrieval follows the gripper and ignores the block and goal
+    # (25 % vs 15 % success measured here). The paper's k_nn 64, re-planning every 4 steps: on 50 episodes
+    # after 1200 steps, 30 % (k 16: 22 %) against 10 % for the untrained encoder (k 16: 14 %). 50 evaluation
+    # episodes (~1.5 min each way) make the two rates comparable; 20 leave a +-10-point noise.
     "fetch_push": Preset(
-        episodes=100, steps=1200, batch_size=64, eval_episodes=20, env_args=("--env.type=fetch_push",),
-        policy_args=("--policy.resize_shape=[64,64]", "--policy.k_nn=16", "--policy.n_action_steps=4",
+        episodes=100, steps=1200, batch_size=64, eval_episodes=50, env_args=("--env.type=fetch_push",),
+        policy_args=("--policy.resize_shape=[64,64]", "--policy.k_nn=64", "--policy.n_action_steps=4",
                      "--policy.pair_quantile=0.025", "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
     ),
