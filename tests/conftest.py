@@ -6,7 +6,12 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("OMP_NUM_THREADS", "2")
+# The suite runs on pytest-xdist workers (`-n auto` in pyproject.toml): each worker and the lerobot-train /
+# lerobot-eval it starts gets an equal share of the cores, never more threads than cores in all (oversubscribed
+# torch threads slow a CPU step several times over).
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+os.environ.setdefault("OMP_NUM_THREADS", str(max(1, _cores // _workers)))
 
 import pytest  # noqa: E402
 
