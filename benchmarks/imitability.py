@@ -15,6 +15,13 @@ DART (`--dart`): the executed action is the expert's plus Gaussian noise, the re
 expert's clean action; only for experts that can label any state (the Push-T feedback and smooth experts, Aloha's
 open-loop plan cannot).
 
+Push-T's pose-error key (`--key error`, best with `--length-scale 150`): what the smooth expert acts on, in
+pixels: the goal centroid minus the block centroid in the block's body axes, the angle error as an arc of
+ANGLE_PX px per radian, and the agent in the block's frame. `--length-scale L` maps every dimension onto a
+circle of angle x / L (one scale for all, in the task's units) instead of min-max per dimension, so cosine
+similarity ranks neighbours by their distance in pixels: min-max made a block turn of one radian count as
+much as ~225 px of travel.
+
 Mirror twins (`--mirror`, Push-T): the bank also holds every demonstration reflected across the goal's axis
 (`lerobot_class.demos.pusht_mirror`, what `lerobot-class mirror` does to a dataset): 2N demonstrations from N
 recordings.
@@ -39,6 +46,7 @@ from lerobot_class.retrieval import knn_action_chunk
 
 warnings.filterwarnings("ignore")
 FRESH_SEED_OFFSET = 100_000  # evaluation seeds are far from the recording seeds
+ANGLE_PX = 100.0  # the pose-error key counts a block turn of 1 rad as 100 px (about the T's size)
 
 
 # ------------------------------------------------------------------------------------------ tasks
@@ -74,20 +82,36 @@ class PushTTask(StateTask):
         self.markov_expert = expert in ("feedback", "smooth")
         self.name = f"pusht ({expert})" if key == "absolute" else f"pusht ({expert}, {key} key)"
         self.key = key
+        self.state = "absolute" if key == "absolute" else "relative"  # what _key stores; `features` maps it
 
     def _key(self) -> np.ndarray:
         from lerobot_class.demos.pusht_feedback import read_pusht_state
 
         agent, pose = read_pusht_state(self.env)
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        if self.key == "relative":  # the agent in the block's frame: where it touches, whatever the pose
+        if self.state == "relative":  # the agent in the block's frame: where it touches, whatever the pose
             d = agent - pose[:2]
             return np.array([*pose[:2], c, s, c * d[0] + s * d[1], -s * d[0] + c * d[1]])
         return np.array([*agent, *pose[:2], c, s])
 
+    def features(self, keys: np.ndarray) -> np.ndarray:
+        """The bank's key features of stored states (N, 6): the states themselves, or (`error`) the pose error
+        in the block's body axes (px), the angle error x ANGLE_PX and the agent in the block's frame (N, 5)."""
+        if self.key != "error":
+            return keys
+        from lerobot_class.demos.pusht_feedback import CENTROID, GOAL, _rot
+
+        angle = np.arctan2(keys[:, 3], keys[:, 2])
+        rot = _rot(angle)  # (N, 2, 2) body -> world
+        centroid = keys[:, :2] + rot @ CENTROID
+        goal = np.asarray(GOAL[:2]) + _rot(GOAL[2]) @ CENTROID
+        e_t = np.einsum("nji,nj->ni", rot, goal - centroid)
+        e_r = (GOAL[2] - angle + np.pi) % (2 * np.pi) - np.pi
+        return np.concatenate([e_t, ANGLE_PX * e_r[:, None], keys[:, 4:6]], axis=1)
+
     def agent_and_angle(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World agent xy (N, 2) and block angle (N,) from keys of either key mode."""
-        if self.key == "relative":  # block xy, cos, sin, agent in the block frame
+        """World agent xy (N, 2) and block angle (N,) from stored states of any key mode."""
+        if self.state == "relative":  # block xy, cos, sin, agent in the block frame
             c, s, d = keys[:, 2], keys[:, 3], keys[:, 4:6]
             agent = keys[:, :2] + np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], 1)
         else:  # agent xy, block xy, cos, sin
@@ -95,12 +119,13 @@ class PushTTask(StateTask):
         return agent, np.arctan2(s, c)
 
     def mirror_keys(self, keys: np.ndarray) -> np.ndarray:
-        """Keys (N, 6) of the mirror-twin states (`lerobot_class.demos.pusht_mirror`), in either key mode."""
+        """Stored states (N, 6) of the mirror-twin states (`lerobot_class.demos.pusht_mirror`), any key mode."""
         from lerobot_class.demos.pusht_mirror import mirror_points
 
-        c, s = keys[:, 2 if self.key == "relative" else 4], keys[:, 3 if self.key == "relative" else 5]
+        relative = self.state == "relative"
+        c, s = keys[:, 2 if relative else 4], keys[:, 3 if relative else 5]
         turned = np.stack([s, c], 1)  # cos, sin of pi/2 - theta
-        if self.key == "relative":  # block xy, cos, sin, agent (u, v) in the block frame -> (-u, v)
+        if relative:  # block xy, cos, sin, agent (u, v) in the block frame -> (-u, v)
             return np.concatenate([mirror_points(keys[:, :2]), turned, -keys[:, 4:5], keys[:, 5:6]], 1)
         return np.concatenate([mirror_points(keys[:, :2]), mirror_points(keys[:, 2:4]), turned], 1)
 
@@ -293,6 +318,16 @@ def circle_keys(x: np.ndarray, lo: np.ndarray, span: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(z), np.sin(z)], axis=-1)
 
 
+def scaled_circle_keys(x: np.ndarray, length: float) -> np.ndarray:
+    """Each dimension onto a circle at angle x / length: one scale for all dimensions, in the state's units.
+
+    Cosine similarity is then the mean of cos(dx / length), which ranks neighbours like the Euclidean
+    distance while dx << length (and stays one-to-one while a dimension's range is under 2 pi length).
+    """
+    z = x / length
+    return np.concatenate([np.cos(z), np.sin(z)], axis=-1)
+
+
 def action_chunks(actions: list[np.ndarray], chunk: int) -> np.ndarray:
     """(N, chunk, A): each frame's next `chunk` actions, the episode's last action repeated past its end."""
     out = []
@@ -318,25 +353,43 @@ class OracleBank:
     frame: ChunkFrame | None = (
         None  # chunks stored as R^T (a - origin) of their frame, mapped back when acting
     )
+    features: Callable[[np.ndarray], np.ndarray] | None = None  # stored states -> key features
+    length_scale: float | None = None  # None: min-max circle keys; else `scaled_circle_keys`
+
+    def embed(self, states: np.ndarray) -> np.ndarray:
+        """Stored states (N, D) -> unit-norm-equal keys, as the bank was built."""
+        x = self.features(states) if self.features is not None else states
+        if self.length_scale is not None:
+            return scaled_circle_keys(x, self.length_scale)
+        return circle_keys(x, self.key_lo, self.key_span)
 
     @classmethod
-    def build(cls, demos: Demos, chunk: int, frame: ChunkFrame | None = None) -> OracleBank:
+    def build(
+        cls,
+        demos: Demos,
+        chunk: int,
+        frame: ChunkFrame | None = None,
+        features: Callable[[np.ndarray], np.ndarray] | None = None,
+        length_scale: float | None = None,
+    ) -> OracleBank:
         states = np.concatenate(demos.keys)
-        key_lo, key_span = _minmax(states)
+        key_lo, key_span = _minmax(features(states) if features is not None else states)
         raw = action_chunks(demos.actions, chunk)
         if frame is not None:
             origin, rot = frame(states)
             raw = np.einsum("nji,ncj->nci", rot, raw - origin[:, None])
         act_lo, act_span = _minmax(raw.reshape(-1, raw.shape[-1]))
         chunks = 2.0 * (raw - act_lo) / act_span - 1.0
-        keys = circle_keys(states, key_lo, key_span)
-        return cls(
-            torch.from_numpy(keys), torch.from_numpy(chunks), key_lo, key_span, act_lo, act_span, frame
-        )
+        bank = cls(
+            torch.empty(0), torch.from_numpy(chunks), key_lo, key_span, act_lo, act_span, frame, features,
+            length_scale,
+        )  # fmt: skip
+        bank.keys = torch.from_numpy(bank.embed(states))
+        return bank
 
     def act(self, state: np.ndarray, k: int, tau: float) -> np.ndarray:
         """class_knn's retrieval on the state key; returns the unnormalised chunk (T, A)."""
-        query = torch.from_numpy(circle_keys(state[None], self.key_lo, self.key_span))
+        query = torch.from_numpy(self.embed(state[None]))
         chunk = knn_action_chunk(query, self.keys, self.chunks, k, tau)[0].numpy()
         chunk = (chunk + 1.0) / 2.0 * self.act_span + self.act_lo
         if self.frame is not None:
@@ -390,8 +443,11 @@ def main() -> None:
     p.add_argument("--chunk", type=int, default=16)
     p.add_argument("--n-action-steps", type=int, default=16)
     p.add_argument("--quick", action="store_true", help="a seconds-long smoke run")
-    p.add_argument("--key", default="absolute", choices=("absolute", "relative"),
-                   help="Push-T key: absolute state, or the block pose + the agent in the block's frame")  # fmt: skip
+    p.add_argument("--key", default="absolute", choices=("absolute", "relative", "error"),
+                   help="Push-T key: absolute state, the block pose + the agent in the block's frame, or the "
+                        "block's pose error in its own axes + the agent in the block's frame")  # fmt: skip
+    p.add_argument("--length-scale", type=float, default=None,
+                   help="keys on circles of angle x / L (task units, e.g. 150 px) instead of min-max")  # fmt: skip
     p.add_argument("--chunks", default="absolute", choices=("absolute", "agent", "block"),
                    help="Push-T chunks: absolute targets, relative to the agent, or that in the block's frame")  # fmt: skip
     p.add_argument("--mirror", action="store_true",
@@ -426,7 +482,8 @@ def main() -> None:
                     sub = Demos(demos.keys[:n], demos.actions[:n], demos.tried, demos.seconds)
                     if args.mirror and isinstance(task, PushTTask):
                         sub = sub.with_mirror_twins(task)
-                    bank = OracleBank.build(sub, args.chunk, frame)
+                    features = task.features if isinstance(task, PushTTask) else None
+                    bank = OracleBank.build(sub, args.chunk, frame, features, args.length_scale)
                     success, reward = evaluate_oracle(
                         task, bank, episodes, args.k, args.tau, args.n_action_steps
                     )
@@ -449,6 +506,7 @@ def main() -> None:
     print(
         f"\nk_nn={args.k}, tau_nn={args.tau}, chunk={args.chunk}, n_action_steps={args.n_action_steps}, "
         f"Push-T key {args.key}, chunks {args.chunks}, "
+        f"keys {'min-max' if args.length_scale is None else f'on one length scale {args.length_scale:g}'}, "
         f"{episodes} fresh evaluation seeds from {FRESH_SEED_OFFSET}; expert success over the seeds tried."
     )
 

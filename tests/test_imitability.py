@@ -95,3 +95,48 @@ def test_quick_run_prints_one_row_per_task() -> None:
     cells = [[c.strip() for c in row.strip("|").split("|")] for row in rows]
     assert all(c[1] == "2" for c in cells)  # two demonstrations each
     assert cells[-1][0] == "aloha_transfer_cube" and cells[-1][3] == "100%"  # its open-loop plan never fails
+
+
+def test_pose_error_key_is_the_smooth_experts_error_and_the_agent_in_the_block_frame() -> None:
+    """`--key error`: (goal - centroid in body axes, ANGLE_PX x angle error, agent in the block's frame)."""
+    from lerobot_class.demos.pusht_feedback import read_pusht_state
+    from lerobot_class.demos.pusht_smooth import body_error
+
+    task = imitability.make_task("pusht", "smooth", "error")
+    rows, expected = [], []
+    for seed in (0, 5, 9):
+        task.reset(seed)
+        for _ in range(3):
+            task.step(task.expert_action())
+        agent, pose = read_pusht_state(task.env)
+        e_t, e_r = body_error(pose)  # the expert's own (scalar) computation
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        d = agent - pose[:2]
+        rows.append(task._key())
+        expected.append([*e_t, imitability.ANGLE_PX * e_r, c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    np.testing.assert_allclose(task.features(np.stack(rows)), np.array(expected), atol=1e-9)
+
+
+def test_length_scale_keys_retrieve_by_pixel_distance() -> None:
+    """With one length scale, class_knn's cosine equals mean cos(dx / L), and the 1-NN is the nearest in px."""
+    task = imitability.make_task("pusht", "smooth", "error")
+    demos = imitability.record_demos(task, 2, dart=0.0, seed=2)
+    length = 150.0
+    bank = imitability.OracleBank.build(
+        demos, chunk=16, frame=task.chunk_frame("block"), features=task.features, length_scale=length
+    )
+    states = np.concatenate(demos.keys)
+    x = task.features(states)
+    query = states[11] + np.array([4.0, -3.0, 0.0, 0.0, 2.0, 1.0])
+    q = task.features(query[None])[0]
+    sims = bank.keys.numpy() @ bank.embed(query[None])[0] / x.shape[1]
+    np.testing.assert_allclose(sims, np.cos((x - q) / length).mean(1), atol=1e-12)
+    nearest = int(np.argmin(((x - q) ** 2).sum(1)))
+    assert int(np.argmax(sims)) == nearest
+    # The chunk that comes back is that neighbour's, replayed from the query's agent in the query's block frame.
+    origin, rot = task.chunk_frame("block")(np.stack([states[nearest], query]))
+    actions = np.concatenate(demos.actions)
+    episode_end = len(demos.actions[0]) if nearest < len(demos.actions[0]) else len(actions)
+    chunk = actions[np.minimum(np.arange(nearest, nearest + 16), episode_end - 1)]
+    expected = origin[1] + (chunk - origin[0]) @ rot[0] @ rot[1].T
+    np.testing.assert_allclose(bank.act(query, k=1, tau=0.01), expected, atol=1e-6)

@@ -134,7 +134,7 @@ def test_imitability_mirror_keys_are_the_keys_of_the_mirrored_state() -> None:
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import imitability
 
-    for key in ("absolute", "relative"):
+    for key in ("absolute", "relative", "error"):
         task = imitability.make_task("pusht", "smooth", key)
         task.reset(3)
         agent, pose = read_pusht_state(task.env)
