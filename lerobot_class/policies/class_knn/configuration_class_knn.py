@@ -24,7 +24,7 @@ import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import OptimizerConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_STATE
 
 from ...pairs import ENGINES as PAIR_ENGINES
 
@@ -102,6 +102,10 @@ class ClassKnnConfig(PreTrainedConfig):
         k_nn: neighbours retrieved by cosine similarity (64).
         tau_nn: softmax temperature over the neighbours' cosine similarities.
         use_state_in_keys: append the normalised state to the bank's keys (and to the query).
+        relative_actions: the bank holds each chunk relative to its own frame's `observation.state` (the first
+            action_dim state dimensions), and a retrieved chunk is added to the query's state: a neighbour's
+            motion replayed from where the robot is, not its absolute targets. For actions that are positions
+            in the state's space (Push-T targets, joint targets). DTW pairs still compare absolute actions.
         retrieval_index: "exact" (a matrix product over the bank) or "faiss" (an IVF index, for huge banks).
         retrieval_nprobe: IVF lists searched with `retrieval_index="faiss"`.
     Bank:
@@ -165,6 +169,7 @@ class ClassKnnConfig(PreTrainedConfig):
     k_nn: int = 64
     tau_nn: float = 0.01
     use_state_in_keys: bool = True
+    relative_actions: bool = False
     retrieval_index: str = "exact"
     retrieval_nprobe: int = 16
     bank_size: int = 0
@@ -235,6 +240,12 @@ class ClassKnnConfig(PreTrainedConfig):
         if not self.image_features and self.robot_state_feature is None:
             raise ValueError(
                 "CLASS needs at least one camera ('observation.images.*') or 'observation.state'."
+            )
+        if self.relative_actions and self.state_dim < self.action_dim:
+            raise ValueError(
+                f"relative_actions adds each chunk to the first {self.action_dim} dimensions of "
+                f"'{OBS_STATE}', but the dataset's state has {self.state_dim}. Use relative_actions=false, or "
+                "a dataset whose state holds the positions the actions command."
             )
         shapes = {ft.shape for ft in self.image_features.values()}
         if len(shapes) > 1:

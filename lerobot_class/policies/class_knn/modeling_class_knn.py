@@ -92,6 +92,8 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.register_buffer("bank_keys", torch.zeros(n, config.key_dim))
         self.register_buffer("bank_chunks", torch.zeros(n, t, a))
         self.register_buffer("bank_built", torch.zeros((), dtype=torch.bool))
+        if config.relative_actions:  # saved with the weights: acting needs it, and has no dataset stats
+            self.register_buffer("state_to_action", self._state_to_action_scale())
         self._bank_stale = True  # set by every optimizer step, cleared by refresh_bank()
         self._index: FaissBankIndex | None = None  # built lazily over the bank when retrieval_index="faiss"
 
@@ -109,6 +111,28 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self._heldout_untrained: dict[str, Any] | None = None
         self._heldout_log: dict[str, float] = {}
         self.reset()
+
+    def _state_to_action_scale(self) -> Tensor:
+        """(A,) normalised-state -> normalised-action displacement factor (ones until stats are known)."""
+        cfg = self.config
+        if self._dataset_stats is None:
+            return torch.ones(cfg.action_dim)  # a checkpoint being loaded: its saved buffer replaces this
+        from ...bank import state_to_action_scale
+
+        return state_to_action_scale(
+            self._dataset_stats, cfg.normalization_mapping, cfg.state_dim, cfg.action_dim
+        )
+
+    def state_anchor(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B, 1, A) what `relative_actions` subtracts from a frame's chunk: its normalised state, in action units."""
+        state = batch[OBS_STATE][..., : self.config.action_dim]
+        return (state * self.state_to_action.to(state)).unsqueeze(1)
+
+    def bank_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+        """The bank row of a preprocessed batch: its normalised chunk, relative to its state if configured."""
+        if self.config.relative_actions:
+            return batch[ACTION] - self.state_anchor(batch).to(batch[ACTION])
+        return batch[ACTION]
 
     # ----------------------------------------------------------------------------------------- pairs
     def _prepare_pairs(self, meta: Any) -> None:
@@ -205,6 +229,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
                 batch_size=self.config.bank_batch_size,
                 num_workers=self.config.bank_num_workers,
                 progress=progress,
+                chunk_of=self.bank_chunk,
             )
         finally:
             self.train(was_training)
@@ -367,8 +392,14 @@ class ClassKnnPolicy(PreTrainedPolicy):
         if self.config.retrieval_index == "faiss":
             if self._index is None:
                 self._index = FaissBankIndex(self.bank_keys, nprobe=self.config.retrieval_nprobe)
-            return self._index.action_chunk(query, self.bank_chunks, self.config.k_nn, self.config.tau_nn)
-        return knn_action_chunk(query, self.bank_keys, self.bank_chunks, self.config.k_nn, self.config.tau_nn)
+            chunk = self._index.action_chunk(query, self.bank_chunks, self.config.k_nn, self.config.tau_nn)
+        else:
+            chunk = knn_action_chunk(
+                query, self.bank_keys, self.bank_chunks, self.config.k_nn, self.config.tau_nn
+            )
+        if self.config.relative_actions:  # absolute before the queue: each tick unnormalises as LeRobot does
+            chunk = chunk + self.state_anchor(batch).to(chunk)
+        return chunk
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
