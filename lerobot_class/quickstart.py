@@ -1,8 +1,9 @@
 """The main job on a small embedded default: record demonstrations, pretrain CLASS, build the bank, roll out.
 
 Every stage runs through the real entry points (`record`, `lerobot-train`, `lerobot-eval`). The default task
-is the one where a CLASS kNN policy succeeds within minutes of CPU (see the README's imitability table:
-Push-T demonstrations from our scripted experts are not imitable by retrieval, even with perfect state keys).
+is the one where a CLASS kNN policy succeeds within minutes of CPU (see the README's imitability table: on
+Push-T, retrieval over perfect state keys imitates our expert only with chunks relative to the agent; with the
+absolute chunks a class_knn bank holds it reaches 36 %).
 Beside CLASS, the same kNN over the untrained encoder (`knn_random`: one step at learning rate 0) shows
 what the pretraining bought.
 """
