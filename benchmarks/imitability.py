@@ -82,7 +82,12 @@ class PushTTask(StateTask):
         self.markov_expert = expert in ("feedback", "smooth")
         self.name = f"pusht ({expert})" if key == "absolute" else f"pusht ({expert}, {key} key)"
         self.key = key
-        self.state = "absolute" if key == "absolute" else "relative"  # what _key stores; `features` maps it
+
+    @property
+    def state(self) -> str:
+        """What `_key` stores: the absolute state, or (`relative`, `error`) the block pose + the agent in its
+        frame, which `features` maps to the error key."""
+        return "absolute" if self.key == "absolute" else "relative"
 
     def _key(self) -> np.ndarray:
         from lerobot_class.demos.pusht_feedback import read_pusht_state
@@ -99,14 +104,9 @@ class PushTTask(StateTask):
         in the block's body axes (px), the angle error x ANGLE_PX and the agent in the block's frame (N, 5)."""
         if self.key != "error":
             return keys
-        from lerobot_class.demos.pusht_feedback import CENTROID, GOAL, _rot
+        from lerobot_class.demos.pusht_smooth import body_error
 
-        angle = np.arctan2(keys[:, 3], keys[:, 2])
-        rot = _rot(angle)  # (N, 2, 2) body -> world
-        centroid = keys[:, :2] + rot @ CENTROID
-        goal = np.asarray(GOAL[:2]) + _rot(GOAL[2]) @ CENTROID
-        e_t = np.einsum("nji,nj->ni", rot, goal - centroid)
-        e_r = (GOAL[2] - angle + np.pi) % (2 * np.pi) - np.pi
+        e_t, e_r = body_error(np.concatenate([keys[:, :2], np.arctan2(keys[:, 3:4], keys[:, 2:3])], axis=1))
         return np.concatenate([e_t, ANGLE_PX * e_r[:, None], keys[:, 4:6]], axis=1)
 
     def agent_and_angle(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -358,7 +358,9 @@ class OracleBank:
 
     def embed(self, states: np.ndarray) -> np.ndarray:
         """Stored states (N, D) -> unit-norm-equal keys, as the bank was built."""
-        x = self.features(states) if self.features is not None else states
+        return self._circle(self.features(states) if self.features is not None else states)
+
+    def _circle(self, x: np.ndarray) -> np.ndarray:
         if self.length_scale is not None:
             return scaled_circle_keys(x, self.length_scale)
         return circle_keys(x, self.key_lo, self.key_span)
@@ -373,7 +375,8 @@ class OracleBank:
         length_scale: float | None = None,
     ) -> OracleBank:
         states = np.concatenate(demos.keys)
-        key_lo, key_span = _minmax(features(states) if features is not None else states)
+        x = features(states) if features is not None else states
+        key_lo, key_span = _minmax(x)
         raw = action_chunks(demos.actions, chunk)
         if frame is not None:
             origin, rot = frame(states)
@@ -384,7 +387,7 @@ class OracleBank:
             torch.empty(0), torch.from_numpy(chunks), key_lo, key_span, act_lo, act_span, frame, features,
             length_scale,
         )  # fmt: skip
-        bank.keys = torch.from_numpy(bank.embed(states))
+        bank.keys = torch.from_numpy(bank._circle(x))
         return bank
 
     def act(self, state: np.ndarray, k: int, tau: float) -> np.ndarray:

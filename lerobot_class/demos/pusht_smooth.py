@@ -93,17 +93,22 @@ def _faces() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray
 FACE_START, FACE_TANGENT, FACE_INWARD, FACE_SPAN, FACE_ARM = _faces()
 
 
-def wrap(angle: float) -> float:
-    """An angle in [-pi, pi)."""
+def wrap(angle: float | np.ndarray) -> float | np.ndarray:
+    """An angle (or array of angles) in [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def body_error(pose: np.ndarray, goal: tuple[float, float, float] = GOAL) -> tuple[np.ndarray, float]:
-    """(goal centroid - centroid in the block's body axes, goal angle - angle wrapped to [-pi, pi))."""
-    rot = _rot(pose[2])
-    c = pose[:2] + rot @ CENTROID
+def body_error(
+    pose: np.ndarray, goal: tuple[float, float, float] = GOAL
+) -> tuple[np.ndarray, float | np.ndarray]:
+    """(goal centroid - centroid in the block's body axes, goal angle - angle wrapped to [-pi, pi)).
+
+    `pose` is one (3,) pose or a batch (..., 3); the results then carry the batch's leading dimensions.
+    """
+    rot = _rot(pose[..., 2])
+    c = pose[..., :2] + rot @ CENTROID
     g = np.asarray(goal[:2]) + _rot(goal[2]) @ CENTROID
-    return rot.T @ (g - c), wrap(goal[2] - pose[2])
+    return (np.swapaxes(rot, -1, -2) @ (g - c)[..., None])[..., 0], wrap(goal[2] - pose[..., 2])
 
 
 def best_pushes(e_t: np.ndarray, e_r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
