@@ -102,10 +102,10 @@ def nearest_in_other_episodes(
 
 
 def heldout_queries(episode_index: np.ndarray, fraction: float) -> np.ndarray:
-    """The rows of the last `fraction` of episodes (at least one), as class_knn's held-out metric takes them."""
-    episodes = np.unique(episode_index)
-    n = max(1, int(round(fraction * len(episodes))))
-    return np.flatnonzero(np.isin(episode_index, episodes[-n:]))
+    """The rows of the episodes class_knn's held-out metric holds out (`heldout.heldout_episodes`)."""
+    from lerobot_class.heldout import heldout_episodes
+
+    return np.flatnonzero(np.isin(episode_index, heldout_episodes(episode_index, fraction)))
 
 
 def bank_keys(checkpoint: str | Path) -> np.ndarray:
