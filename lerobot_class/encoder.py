@@ -103,8 +103,11 @@ def training_autocast(enabled: bool, device: torch.device | str) -> contextlib.A
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-def build_resnet_trunk(backbone: str, weights: str | None, use_group_norm: bool) -> nn.Sequential:
-    """A torchvision ResNet without its pooling/classifier, BatchNorm swapped for GroupNorm.
+def build_resnet_trunk(
+    backbone: str, weights: str | None, use_group_norm: bool, stages: int = 4
+) -> nn.Sequential:
+    """A torchvision ResNet's stem and first `stages` residual stages (no pooling/classifier), BatchNorm
+    swapped for GroupNorm.
 
     Unlike LeRobot's Diffusion encoder, GroupNorm is allowed on top of ImageNet weights: the paper (and
     Diffusion Policy's reference code) keep the ImageNet convolutions and start the norms fresh.
@@ -119,7 +122,7 @@ def build_resnet_trunk(backbone: str, weights: str | None, use_group_norm: bool)
             "Without network access, pass --policy.pretrained_backbone_weights=null to start from random "
             "weights (or pre-populate the torch hub cache)."
         ) from err
-    trunk = nn.Sequential(*list(model.children())[:-2])
+    trunk = nn.Sequential(*list(model.children())[: 4 + stages])  # conv1, bn1, relu, maxpool, layer1..
     if use_group_norm:
         trunk = _replace_submodules(
             root_module=trunk,
@@ -209,7 +212,9 @@ class RgbEncoder(nn.Module):
     def __init__(self, config: ClassKnnConfig):
         super().__init__()
         weights = None if config.encoder_path else config.pretrained_backbone_weights
-        self.backbone = build_resnet_trunk(config.vision_backbone, weights, config.use_group_norm)
+        self.backbone = build_resnet_trunk(
+            config.vision_backbone, weights, config.use_group_norm, config.resnet_stages
+        )
         c = config.image_shape[0]
         feature_map_shape = get_output_shape(self.backbone, (1, c, *config.crop_hw))[1:]
         self.pool = SpatialSoftmax(feature_map_shape, num_kp=config.spatial_softmax_num_keypoints)

@@ -35,7 +35,7 @@ RESNETS = {
     ((3, 8, 36, 3), True): "resnet152",
 }
 INPUT_FIELDS = ("camera_keys", "image_shape", "resize_shape", "crop_shape")
-VISION_FIELDS = ("vision_backbone", "use_group_norm", "spatial_softmax_num_keypoints")
+VISION_FIELDS = ("vision_backbone", "resnet_stages", "use_group_norm", "spatial_softmax_num_keypoints")
 STATE_FIELDS = ("state_dim", "state_hidden_dim", "state_feature_dim")
 
 
@@ -55,6 +55,7 @@ class EncoderSpec:
     state_feature_dim: int
     feature_dim: int
     image_normalization: str = "mean_std (LeRobot's ImageNet stats by default)"
+    resnet_stages: int = 4  # encoders exported before the field existed kept all four
 
     @classmethod
     def of(cls, config: ClassKnnConfig) -> EncoderSpec:
@@ -66,6 +67,7 @@ class EncoderSpec:
             resize_shape=tuple(config.resize_shape) if config.resize_shape else None,
             crop_shape=tuple(config.crop_hw) if images else None,
             vision_backbone=config.vision_backbone,
+            resnet_stages=config.resnet_stages,
             use_group_norm=config.use_group_norm,
             spatial_softmax_num_keypoints=config.spatial_softmax_num_keypoints,
             state_dim=config.state_dim,
@@ -88,6 +90,7 @@ class EncoderSpec:
         """The class_knn config fields that rebuild this encoder's architecture and input size."""
         return {
             "vision_backbone": self.vision_backbone,
+            "resnet_stages": self.resnet_stages,
             "use_group_norm": self.use_group_norm,
             "spatial_softmax_num_keypoints": self.spatial_softmax_num_keypoints,
             "resize_shape": self.resize_shape,
@@ -99,7 +102,8 @@ class EncoderSpec:
     def architecture(self) -> str:
         if self.camera_keys:
             norm = "GroupNorm" if self.use_group_norm else "BatchNorm"
-            return f"{self.vision_backbone} ({norm}, {self.spatial_softmax_num_keypoints} keypoints)"
+            stages = "" if self.resnet_stages == 4 else f", {self.resnet_stages} of 4 stages"
+            return f"{self.vision_backbone} ({norm}{stages}, {self.spatial_softmax_num_keypoints} keypoints)"
         return f"a state MLP ({self.state_dim} -> {self.state_hidden_dim} -> {self.state_feature_dim})"
 
     def check_inputs(self, expected: dict[str, Any], source: str | Path) -> None:
@@ -197,11 +201,13 @@ def weights_architecture(state: dict[str, torch.Tensor]) -> str:
             stages.setdefault(int(parts[2]), set()).add(int(parts[3]))
     if not stages:
         return "a state MLP" if any(k.startswith("state.") for k in state) else "no known CLASS encoder"
-    blocks = tuple(len(stages.get(i, ())) for i in (4, 5, 6, 7))
+    blocks = tuple(len(stages[i]) for i in (4, 5, 6, 7) if i in stages)
     bottleneck = any(k.startswith("rgb.backbone.") and ".conv3." in k for k in state)
-    name = RESNETS.get((blocks, bottleneck), f"a ResNet with {blocks} blocks per stage")
+    names = [n for (full, neck), n in RESNETS.items() if full[: len(blocks)] == blocks and neck == bottleneck]
+    name = names[0] if len(names) == 1 else f"a ResNet with {blocks} blocks per stage"
     norm = "BatchNorm" if any(k.endswith("running_mean") for k in state) else "GroupNorm"
-    return f"{name} ({norm})"
+    stages_kept = "" if len(blocks) == 4 else f", {len(blocks)} of 4 stages"
+    return f"{name} ({norm}{stages_kept})"
 
 
 def load_encoder_weights(encoder: torch.nn.Module, path_or_repo: str | Path, config: ClassKnnConfig) -> None:

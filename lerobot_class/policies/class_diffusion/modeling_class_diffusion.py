@@ -33,6 +33,11 @@ class ClassDiffusionPolicy(DiffusionPolicy):
     def __init__(self, config: ClassDiffusionConfig, **kwargs: Any):
         if config.encoder_path and config.image_features:
             _, spec, _ = read_encoder(config.encoder_path)
+            if spec.resnet_stages != 4:
+                raise ValueError(
+                    f"{config.encoder_path} is {spec.architecture()}: Diffusion Policy's RGB encoder is the whole "
+                    "ResNet trunk, so class_diffusion needs an encoder pretrained with --policy.resnet_stages=4."
+                )
             if config.crop_shape is None and spec.crop_shape:
                 config.crop_shape = spec.crop_shape
             if config.resize_shape is None and spec.resize_shape:

@@ -79,6 +79,8 @@ class ClassKnnConfig(PreTrainedConfig):
         online_sample_size: frames sampled to estimate the online mode's threshold and CDF.
     Encoder:
         vision_backbone: a torchvision ResNet ("resnet18" in the paper).
+        resnet_stages: residual stages of the backbone kept (4: the whole trunk, stride 32, the paper's; 3 drops
+            the last: stride 16, a 2x finer keypoint grid at small CPU image sizes, and a cheaper step).
         pretrained_backbone_weights: torchvision weights to start from (None: random initialisation).
         use_group_norm: GroupNorm instead of BatchNorm in the backbone (the paper's choice; batch-free).
         spatial_softmax_num_keypoints: keypoints of the spatial softmax (2 features each, per camera).
@@ -141,6 +143,7 @@ class ClassKnnConfig(PreTrainedConfig):
 
     # Encoder.
     vision_backbone: str = "resnet18"
+    resnet_stages: int = 4
     pretrained_backbone_weights: str | None = "ResNet18_Weights.IMAGENET1K_V1"
     use_group_norm: bool = True
     spatial_softmax_num_keypoints: int = 32
@@ -216,6 +219,10 @@ class ClassKnnConfig(PreTrainedConfig):
             )
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"vision_backbone must be a torchvision ResNet, got {self.vision_backbone!r}.")
+        if self.resnet_stages not in (1, 2, 3, 4):
+            raise ValueError(
+                f"resnet_stages must be 1, 2, 3 or 4 (a ResNet has four), got {self.resnet_stages!r}."
+            )
         for name in ("train_bf16", "channels_last"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}.")
