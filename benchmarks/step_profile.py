@@ -3,8 +3,9 @@
 The step is class_knn's own observation encoder (ResNet-18 with GroupNorm + spatial softmax, random crop +
 noise) forward, the soft InfoNCE loss and backward, fp32, batch 64, at the dataset size and at the CPU
 preset. Variants, each timed in this run against the eager NCHW baseline: `channels_last` (the policy's
-flag) and `torch.compile` of the encoder (inductor; its compile time is reported apart). The profiler's
-share of convolution kernels (forward + backward) says how much any fusion could save at best.
+flag), `torch.compile` of the encoder (inductor; its compile time is reported apart) and, another model,
+`resnet_stages=3` (the trunk without its last stage). The profiler's share of convolution kernels (forward +
+backward) says how much any fusion could save at best.
 
     python benchmarks/step_profile.py                 # 96x96 and 64x64, with torch.compile (~5 min on 2 cores)
     python benchmarks/step_profile.py --no-compile    # eager variants only
@@ -23,13 +24,16 @@ import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_class import ClassKnnConfig
+from lerobot_class.atomic import write_text
 from lerobot_class.encoder import ObservationEncoder
 from lerobot_class.loss import soft_info_nce
 
 CAMERA = "observation.image"
 
 
-def make_encoder(size: int, channels_last: bool, keypoints: int) -> tuple[ObservationEncoder, ClassKnnConfig]:
+def make_encoder(
+    size: int, channels_last: bool, keypoints: int, stages: int = 4
+) -> tuple[ObservationEncoder, ClassKnnConfig]:
     """class_knn's encoder for (3, size, size) images, fp32, the same initial weights for every variant."""
     cfg = ClassKnnConfig(
         pretrained_backbone_weights=None,
@@ -37,6 +41,7 @@ def make_encoder(size: int, channels_last: bool, keypoints: int) -> tuple[Observ
         train_bf16=False,
         channels_last=channels_last,
         spatial_softmax_num_keypoints=keypoints,
+        resnet_stages=stages,
     )
     cfg.input_features = {CAMERA: PolicyFeature(FeatureType.VISUAL, (3, size, size))}
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
@@ -93,9 +98,11 @@ def main() -> None:
     if args.quick:
         args.sizes, args.batch_size, args.repeats, args.no_compile = [40], 8, 1, True
     keypoints = 8 if args.quick else 32
-    variants = {"baseline (eager, NCHW)": (False, False), "channels_last": (True, False)}
+    # name -> (channels_last, torch.compile, ResNet stages kept)
+    variants = {"baseline (eager, NCHW)": (False, False, 4), "channels_last": (True, False, 4)}
     if not args.no_compile:
-        variants["torch.compile (inductor)"] = (False, True)
+        variants["torch.compile (inductor)"] = (False, True, 4)
+    variants["resnet_stages=3 (stride 16; another trunk)"] = (False, False, 3)
 
     lines = [
         f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
@@ -110,8 +117,8 @@ def main() -> None:
         batch = {CAMERA: torch.rand(args.batch_size, 3, size, size, generator=g)}
         weights = (torch.rand(args.batch_size, args.batch_size, generator=g) < 0.03).float()
         base = None
-        for name, (channels_last, compiled) in variants.items():
-            encoder, cfg = make_encoder(size, channels_last, keypoints)
+        for name, (channels_last, compiled, stages) in variants.items():
+            encoder, cfg = make_encoder(size, channels_last, keypoints, stages)
             run = torch.compile(encoder) if compiled else encoder
             step = training_step(run, cfg, batch, weights)
             warm, sec = seconds_per_call(step, warmup=2, repeats=args.repeats)
@@ -126,10 +133,10 @@ def main() -> None:
         f"- {s}x{s} baseline: {share:.0%} of the step's CPU time in convolution kernels"
         for s, share in shares
     ]
-    text = "\n".join(lines)
-    print(text)
+    text = "\n".join(lines) + "\n"
+    print(text, end="")
     if args.out:
-        args.out.write_text(text + "\n")
+        write_text(args.out, text)  # atomic: a cut run leaves no half table
 
 
 if __name__ == "__main__":

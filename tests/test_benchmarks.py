@@ -65,7 +65,10 @@ def test_success_benchmark_tiny(tmp_path):
         ("bank_build.py", ["| in-memory gather |", "Both banks are equal"]),
         ("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]),
         ("pair_cache.py", ["speed-up", "recall"]),
-        ("step_profile.py", ["| channels_last |", "in convolution kernels"]),
+        (
+            "step_profile.py",
+            ["| channels_last |", "| resnet_stages=3 (stride 16; another trunk) |", "in convolution kernels"],
+        ),
         ("train_speed.py", ["| bf16+crop+CL |", "vs baseline", "NN is a positive"]),
     ],
 )
