@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import pytest
 import torch
@@ -58,37 +57,38 @@ def test_weights_name_their_stage_count(pusht_meta):
 
 
 @pytest.fixture(scope="module")
-def three_stage_encoder(trained, tmp_path_factory):
-    """An exported encoder folder whose config and weights are a 3-stage trunk's."""
+def three_stage_encoder(trained, pusht_meta, tmp_path_factory):
+    """(an exported encoder folder whose config and weights are a 3-stage trunk's, those weights)."""
     from lerobot_class.export import export_encoder
 
     *_, ckpt = trained
-    policy = trained[0]
     folder = export_encoder(ckpt, tmp_path_factory.mktemp("enc3") / "encoder")
-    cfg = tiny_config(policy._dataset_meta, resnet_stages=3)
+    cfg = tiny_config(pusht_meta, resnet_stages=3)
+    torch.manual_seed(1)
     state = ObservationEncoder(cfg).state_dict()
     save_file({k: v.contiguous() for k, v in state.items()}, str(folder / "model.safetensors"))
     meta = json.loads((folder / "encoder_config.json").read_text())
     meta["spec"] = EncoderSpec.of(cfg).to_json()
     (folder / "encoder_config.json").write_text(json.dumps(meta))
-    return folder
+    return folder, state
 
 
 def test_a_three_stage_encoder_loads_into_a_three_stage_policy_only(three_stage_encoder, pusht_meta):
-    policy = ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(three_stage_encoder), resnet_stages=3))
+    folder, state = three_stage_encoder
+    policy = ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(folder), resnet_stages=3))
     assert len(policy.encoder.rgb.backbone) == 7
+    for key, value in policy.encoder.state_dict().items():
+        torch.testing.assert_close(value, state[key])
     with pytest.raises(ValueError, match=r"3 of 4 stages.*--policy.resnet_stages=3"):
-        ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(three_stage_encoder)))
+        ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(folder)))
 
 
-def test_class_diffusion_refuses_a_three_stage_encoder(three_stage_encoder, pusht_meta, tmp_path):
+def test_class_diffusion_refuses_a_three_stage_encoder(three_stage_encoder, pusht_meta):
     from test_contract import dp_config
 
     from lerobot_class.policies.class_diffusion.modeling_class_diffusion import ClassDiffusionPolicy
 
-    folder = tmp_path / "enc"
-    shutil.copytree(three_stage_encoder, folder)
-    cfg = dp_config(encoder_path=str(folder))
+    cfg = dp_config(encoder_path=str(three_stage_encoder[0]))
     cfg.input_features = tiny_config(pusht_meta).input_features
     with pytest.raises(
         ValueError, match=r"3 of 4 stages.*needs an encoder pretrained with --policy.resnet_stages=4"
