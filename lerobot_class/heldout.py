@@ -20,6 +20,8 @@ from .retrieval import knn_action_chunk
 logger = logging.getLogger(__name__)
 
 HELDOUT_FILE = "heldout_retrieval.json"
+# The paper picks tau_nn by validation retrieval error; the report tries the configured one times these.
+TAU_FACTORS = (0.25, 0.5, 1.0, 2.0)
 
 
 def heldout_episodes(episode_index: np.ndarray, holdout_fraction: float) -> np.ndarray:
@@ -87,6 +89,29 @@ def heldout_retrieval_error(
     }
 
 
+def tau_nn_sweep(
+    keys: Tensor,
+    chunks: Tensor,
+    episode_index: np.ndarray | Tensor,
+    k: int,
+    tau_nn: float,
+    holdout_fraction: float = 0.1,
+) -> dict[str, Any]:
+    """`heldout_retrieval_error`'s chunk MAE at tau_nn x `TAU_FACTORS`, and the tau_nn with the lowest.
+
+    tau_nn only weights the retrieved neighbours, so it can be chosen after training, at no cost to the
+    encoder: this is the validation choice the paper makes (from {0.01, 0.02}), over a wider grid.
+    """
+    errors = {
+        tau: heldout_retrieval_error(keys, chunks, episode_index, k, tau, holdout_fraction)["chunk_mae"]
+        for tau in (float(f"{tau_nn * f:.6g}") for f in TAU_FACTORS)
+    }
+    return {
+        "chunk_mae": {f"{tau:g}": err for tau, err in errors.items()},
+        "best_tau_nn": min(errors, key=errors.get),
+    }
+
+
 def heldout_skip_reason(bank_rows: int, frame_index: np.ndarray, episode_index: np.ndarray) -> str | None:
     """Why the metric cannot be computed from this bank (None when it can).
 
@@ -111,8 +136,10 @@ def heldout_report(
     k: int,
     temperature: float,
     ema_step: int | None,
+    tau_sweep: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The JSON written next to a checkpoint: both figures of `heldout_retrieval_error` and their settings."""
+    """The JSON written next to a checkpoint: both figures of `heldout_retrieval_error`, their settings and
+    the trained encoder's `tau_nn_sweep`."""
     return {
         "metric": "normalised action-chunk error of the kNN prediction for held-out episodes' frames, "
         "retrieved from a bank of the other episodes (chunk_mae: mean |error|, chunk_mse: mean error^2)",
@@ -122,6 +149,7 @@ def heldout_report(
         "ema_step": ema_step,
         "trained": trained,
         "untrained": untrained,
+        "tau_nn_sweep": tau_sweep,
     }
 
 
@@ -144,3 +172,11 @@ def log_heldout_report(report: dict[str, Any]) -> None:
         trained["chunk_mae"],
         "n/a" if untrained is None else f"{untrained['chunk_mae']:.4f}",
     )
+    sweep = report.get("tau_nn_sweep")
+    if sweep is not None and sweep["best_tau_nn"] != report["tau_nn"]:
+        errors = ", ".join(f"{tau} {err:.4f}" for tau, err in sweep["chunk_mae"].items())
+        logger.info(
+            "Held-out chunk MAE by tau_nn: %s; the lowest is at tau_nn=%g (configured %g). tau_nn only weights "
+            "the retrieved neighbours: act with it by adding --policy.tau_nn=%g to lerobot-eval.",
+            errors, sweep["best_tau_nn"], report["tau_nn"], sweep["best_tau_nn"],
+        )  # fmt: skip

@@ -16,6 +16,7 @@ from lerobot_class.heldout import (
     heldout_episodes,
     heldout_retrieval_error,
     heldout_skip_reason,
+    tau_nn_sweep,
 )
 
 
@@ -61,6 +62,26 @@ def test_error_equals_a_literal_loop(query_batch_size):
     assert out["chunk_mae"] == pytest.approx(mae, rel=1e-9)
     assert out["chunk_mse"] == pytest.approx(mse, rel=1e-9)
     assert mae > 0.05  # a random bank does not predict random chunks: the comparison is not vacuous
+
+
+def test_tau_sweep_equals_the_literal_loop_at_each_temperature():
+    """Keys with a structure (chunks follow the keys) so that the temperature matters and has a best value."""
+    g = torch.Generator().manual_seed(2)
+    lengths = [4, 5, 3, 6, 4, 5, 4, 3]
+    episode_index = np.repeat(np.arange(len(lengths)), lengths)
+    keys = torch.randn(len(episode_index), 4, generator=g, dtype=torch.float64)
+    chunks = torch.tanh(keys[:, :2]).unsqueeze(1).repeat(1, 3, 1)
+    chunks = chunks + 0.3 * torch.randn(chunks.shape, generator=g, dtype=torch.float64)
+    sweep = tau_nn_sweep(keys, chunks, episode_index, k=5, tau_nn=0.2, holdout_fraction=0.25)
+    assert list(sweep["chunk_mae"]) == ["0.05", "0.1", "0.2", "0.4"]
+    literal = {
+        tau: literal_heldout_error(keys, chunks, episode_index, {6, 7}, k=5, tau=float(tau))[0]
+        for tau in sweep["chunk_mae"]
+    }
+    for tau, err in sweep["chunk_mae"].items():
+        assert err == pytest.approx(literal[tau], rel=1e-9), tau
+    assert sweep["best_tau_nn"] == float(min(literal, key=literal.get))
+    assert len({round(e, 6) for e in literal.values()}) == 4  # the temperatures do differ here
 
 
 def test_a_query_never_retrieves_its_own_episode():
@@ -149,6 +170,10 @@ def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_met
         assert saved[name]["chunk_mse"] == pytest.approx(ref["chunk_mse"], rel=1e-5), name
         assert saved[name]["n_queries"] == 24 and saved[name]["n_bank"] == 48
     assert saved["trained"]["chunk_mae"] != pytest.approx(saved["untrained"]["chunk_mae"], rel=1e-3)
+    # The trained encoder's tau_nn sweep includes the configured temperature's figure.
+    sweep = saved["tau_nn_sweep"]
+    assert sweep["chunk_mae"]["0.5"] == pytest.approx(saved["trained"]["chunk_mae"], rel=1e-9)
+    assert sweep["best_tau_nn"] in {float(t) for t in sweep["chunk_mae"]}
 
     # forward reports the latest figures, which lerobot-train logs with its other training metrics.
     batch = preprocessed_batch(repo_id, root, policy)

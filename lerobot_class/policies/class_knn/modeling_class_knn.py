@@ -34,6 +34,7 @@ from ...heldout import (
     heldout_retrieval_error,
     heldout_skip_reason,
     log_heldout_report,
+    tau_nn_sweep,
 )
 from ...loss import soft_info_nce
 from ...pairs.lookup import PairLookup
@@ -283,6 +284,14 @@ class ClassKnnPolicy(PreTrainedPolicy):
             k=cfg.k_nn,
             temperature=cfg.tau_nn,
             ema_step=int(self.ema.step) if self.ema is not None else None,
+            tau_sweep=tau_nn_sweep(
+                self.bank_keys,
+                self.bank_chunks,
+                frames.episode_index,
+                cfg.k_nn,
+                cfg.tau_nn,
+                cfg.heldout_fraction,
+            ),
         )
         write_json(save_directory / HELDOUT_FILE, report)
         # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
