@@ -13,7 +13,8 @@ the real `lerobot-eval`, and report the maximum and the final success rate (mean
 
 Scales: `cpu-small` (a real number in under 30 minutes on 2 CPU cores: low-resolution Push-T, few
 steps, 10 evaluation episodes), `cpu` (<= 90 minutes per task on 2 CPU cores: Aloha transfer-cube from 50
-demonstrations rendered at 120x160, Push-T from 206; 50 evaluation episodes for the final checkpoint,
+demonstrations rendered at 120x160, with a 3-stage trunk and tau_nn 0.0025 (the lowest held-out retrieval
+error), Push-T from 206; 50 evaluation episodes for the final checkpoint,
 Diffusion Policy trained for the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
 GPU: 50 evaluation episodes, 3 seeds, all tasks). `--tiny` is a smoke configuration for tests. Writes
 `results.csv`, `results.md` and `success_vs_step.png` into `--out-dir`.
@@ -63,6 +64,9 @@ class Scale:
     # k_nn per family for the kNN methods and the oracle alike (default 64, the paper's). Push-T's smooth expert
     # is multimodal at a state: averaging 64 neighbours stalls the agent (0 %), the nearest one does not.
     k_nn: dict[str, int] = field(default_factory=dict)
+    # tau_nn per family for the kNN methods and the oracle alike (default PAPER_TAU's). Acting settings only:
+    # the encoder trains the same whatever they are.
+    tau_nn: dict[str, float] = field(default_factory=dict)
     # Episodes at the checkpoints before the last (None: eval_episodes).
     curve_eval_episodes: int | None = None
     # DP trains for the wall-clock seconds class_knn took (its steps from a short timing run).
@@ -70,6 +74,9 @@ class Scale:
 
     def image_for(self, family: str) -> list[int] | None:
         return self.image.get(family) if isinstance(self.image, dict) else self.image
+
+    def tau_for(self, family: str, hetero: bool = False) -> float:
+        return self.tau_nn.get(family, PAPER_TAU.get(family, (0.01, 0.02))[1 if hetero else 0])
 
 
 PAPER_K = {"pusht": 0.015}  # pair_quantile per task family; 0.025 otherwise
@@ -103,8 +110,8 @@ SCALES = {
         episodes={"aloha": 50, "pusht": 206}, steps=2000, dp_steps=0, evals=2, eval_episodes=50, batch_size=64,
         image={"aloha": [72, 96], "pusht": [64, 64]}, keypoints=32, dp_down_dims=[64, 128, 256],
         dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False,
-        knn_args={"aloha": ("--policy.use_state_in_keys=false",)}, k_nn={"pusht": 1}, curve_eval_episodes=10,
-        dp_equal_time=True,
+        knn_args={"aloha": ("--policy.use_state_in_keys=false", "--policy.resnet_stages=3")}, k_nn={"pusht": 1},
+        tau_nn={"aloha": 0.0025}, curve_eval_episodes=10, dp_equal_time=True,
     ),
     "gpu-full": Scale(
         tasks=tuple(TASKS), methods=ALL_METHODS, seeds=(0, 1, 2),
@@ -176,13 +183,12 @@ def oracle(task: str, scale: Scale, seed: int, mirror: bool = False) -> tuple[fl
     if mirror:
         demos = demos.with_mirror_twins(state_task)
     bank = imitability.OracleBank.build(demos, chunk=16)
-    tau = PAPER_TAU.get(family, (0.01, 0.02))[0]
     rate, best = imitability.evaluate_oracle(
         state_task,
         bank,
         scale.eval_episodes,
         k=scale.k_nn.get(family, 64),
-        tau=tau,
+        tau=scale.tau_for(family),
         n_action_steps=16,
         first_seed=EVAL_SEED + seed,
     )
@@ -226,7 +232,7 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
         f"--log_freq={max(1, steps // 10)}",
     ]  # fmt: skip
     if method.startswith("class_knn") or method.startswith("knn"):
-        tau = PAPER_TAU.get(family, (0.01, 0.02))[1 if hetero else 0]
+        tau = scale.tau_for(family, hetero)
         args = [
             "--policy.type=class_knn", f"--policy.pair_quantile={PAPER_K.get(family, 0.025)}",
             f"--policy.tau_nn={tau}", f"--policy.spatial_softmax_num_keypoints={scale.keypoints}",
