@@ -102,9 +102,9 @@ def tau_nn_sweep(
     tau_nn only weights the retrieved neighbours, so it can be chosen after training, at no cost to the
     encoder: this is the validation choice the paper makes (from {0.01, 0.02}), over a wider grid.
     """
-    errors = {
+    errors = {  # the factors are powers of two: tau_nn * f is exact, and f = 1 is the configured tau_nn itself
         tau: heldout_retrieval_error(keys, chunks, episode_index, k, tau, holdout_fraction)["chunk_mae"]
-        for tau in (float(f"{tau_nn * f:.6g}") for f in TAU_FACTORS)
+        for tau in (tau_nn * f for f in TAU_FACTORS)
     }
     return {
         "chunk_mae": {f"{tau:g}": err for tau, err in errors.items()},

@@ -82,6 +82,9 @@ def test_tau_sweep_equals_the_literal_loop_at_each_temperature():
         assert err == pytest.approx(literal[tau], rel=1e-9), tau
     assert sweep["best_tau_nn"] == float(min(literal, key=literal.get))
     assert len({round(e, 6) for e in literal.values()}) == 4  # the temperatures do differ here
+    # A temperature with more digits than the JSON keys show: the sweep still runs at it, not at a rounding.
+    odd = tau_nn_sweep(keys, chunks, episode_index, k=5, tau_nn=0.0123456789, holdout_fraction=0.25)
+    assert odd["best_tau_nn"] in {0.0123456789 * f for f in (0.25, 0.5, 1.0, 2.0)}
 
 
 def test_a_query_never_retrieves_its_own_episode():
