@@ -34,6 +34,7 @@ from ..atomic import (
     write_json,
     write_text,
 )
+from ..envs import descriptions
 from ..envs.fetch import FPS as FETCH_FPS
 from ..envs.fetch import MAX_STEPS as FETCH_MAX_STEPS
 from .fetch_expert import FEATURES as FETCH_FEATURES
@@ -212,7 +213,7 @@ PUSHT = TaskSpec(
     fps=10,
     max_steps=300,
     robot_type="2d pointer",
-    description="Push the T-shaped block onto the T-shaped target.",
+    description=descriptions.PUSHT,
     features={
         "observation.image": {
             "dtype": "video",
@@ -281,7 +282,7 @@ ALOHA_TRANSFER_CUBE = TaskSpec(
     fps=50,
     max_steps=400,
     robot_type="aloha",
-    description="Pick up the cube with the right arm and transfer it to the left arm.",
+    description=descriptions.ALOHA["transfer_cube"],
     features={
         "observation.images.top": {
             "dtype": "video",
@@ -323,7 +324,7 @@ FETCH_PUSH = TaskSpec(
     fps=FETCH_FPS,
     max_steps=FETCH_MAX_STEPS,
     robot_type="fetch",
-    description="Push the block to the red goal on the table.",
+    description=descriptions.FETCH_PUSH,
     features=FETCH_FEATURES,
     make_env=_make_fetch,
     to_frame=fetch_frame,

@@ -30,6 +30,8 @@ from gym_aloha.env import AlohaEnv
 from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
 from gymnasium import spaces
 
+from . import descriptions
+
 logger = logging.getLogger(__name__)
 
 #: Cameras defined in gym_aloha's scene and arm XMLs.
@@ -211,6 +213,11 @@ class FastAlohaEnv(AlohaEnv):
             visual.global_.offheight = max(visual.global_.offheight, need_h)
             visual.global_.offwidth = max(visual.global_.offwidth, need_w)
         visual.quality.shadowsize = self.shadow_size
+
+    @property
+    def task_description(self) -> str:
+        """lerobot-eval's ``observation["task"]`` (see ``descriptions``: async eval workers need it)."""
+        return descriptions.ALOHA[self.task]
 
     def render(self) -> np.ndarray:
         """The ``top`` camera at the visualization size: the last observation's frame when it is that size."""

@@ -14,6 +14,7 @@ Both Aloha types render `top` directly at `--env.observation_height` x `--env.ob
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, PolicyFeature
@@ -36,6 +37,9 @@ class _ProjectEnv:
 
     @property
     def gym_id(self) -> str:
+        # LeRobot's async eval workers are fresh forkserver interpreters that call this before gym.make:
+        # importing the package here registers the ids there too.
+        importlib.import_module(self.package_name)
         ids = self.gym_ids()
         if self.task not in ids:
             raise ValueError(

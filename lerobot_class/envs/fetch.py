@@ -20,6 +20,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from . import descriptions
+
 logger = logging.getLogger(__name__)
 
 TASK_ID = "FetchPush-v4"
@@ -145,6 +147,11 @@ class FetchImageEnv(gym.Wrapper):
     @property
     def render_mode(self) -> str:
         return "rgb_array"
+
+    @property
+    def task_description(self) -> str:
+        """lerobot-eval's ``observation["task"]`` (see ``descriptions``: async eval workers need it)."""
+        return descriptions.FETCH_PUSH
 
     def _set_camera(self, params: dict[str, Any]) -> None:
         self._camera.lookat[:] = params["lookat"]

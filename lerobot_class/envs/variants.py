@@ -16,6 +16,8 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
+from . import descriptions
+
 
 class _EpisodeRng(gym.Wrapper):
     """A per-episode generator: derived from the reset seed, or advanced for unseeded resets."""
@@ -46,6 +48,9 @@ def sample_distinct_colors(
 
 class PushTRandColor(_EpisodeRng):
     """Random per-episode colours for gym_pusht's background, goal, T block and agent."""
+
+    #: lerobot-eval's ``observation["task"]`` (gym_pusht has none; see ``descriptions``).
+    task_description = descriptions.PUSHT
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
