@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .retrieval import knn_action_chunk
+from .retrieval import cosine_top_k, weighted_chunks
 
 logger = logging.getLogger(__name__)
 
@@ -44,23 +45,24 @@ def heldout_episodes(episode_index: np.ndarray, holdout_fraction: float) -> np.n
 
 
 @torch.no_grad()
-def heldout_retrieval_error(
+def heldout_retrieval_errors(
     keys: Tensor,
     chunks: Tensor,
     episode_index: np.ndarray | Tensor,
     k: int,
-    temperature: float,
+    temperatures: Sequence[float],
     holdout_fraction: float = 0.1,
     query_batch_size: int = 512,
-) -> dict[str, Any]:
-    """Error of the policy's kNN prediction for held-out frames, retrieved from a bank of the other episodes.
+) -> dict[float, dict[str, Any]]:
+    """Error of the policy's kNN prediction for held-out frames, retrieved from a bank of the other episodes,
+    at each of `temperatures` (one search, weighted once per temperature).
 
     keys (N, D) and chunks (N, T, A) are the bank rows in dataset order, `episode_index` (N,) their episodes.
-    Each query frame's chunk is predicted exactly as the policy acts (`knn_action_chunk`: cosine top-k,
-    softmax(sim / temperature) weights; the exact search, whatever `retrieval_index` says) and compared
-    with its true normalised chunk. `chunk_mae` is the mean absolute difference and `chunk_mse` the mean
-    squared difference, both over every query, chunk step and action dimension, in normalised units
-    (min-max actions lie in [-1, 1]).
+    Each query frame's chunk is predicted exactly as the policy acts (`cosine_top_k`, then
+    `weighted_chunks`: softmax(sim / temperature) weights; the exact search, whatever `retrieval_index`
+    says) and compared with its true normalised chunk. `chunk_mae` is the mean absolute difference and
+    `chunk_mse` the mean squared difference, both over every query, chunk step and action dimension, in
+    normalised units (min-max actions lie in [-1, 1]).
     """
     episode_index = np.asarray(torch.as_tensor(episode_index).cpu())
     if len(episode_index) != len(keys) or len(keys) != len(chunks):
@@ -72,43 +74,58 @@ def heldout_retrieval_error(
     is_query = torch.from_numpy(np.isin(episode_index, held)).to(keys.device)
     bank_keys, bank_chunks = keys[~is_query], chunks[~is_query]
     query_keys, query_chunks = keys[is_query], chunks[is_query]
-    abs_sum = sq_sum = 0.0
+    sums = {tau: [0.0, 0.0] for tau in temperatures}  # tau -> [sum |error|, sum error^2]
     for start in range(0, len(query_keys), query_batch_size):
         stop = start + query_batch_size
-        pred = knn_action_chunk(query_keys[start:stop], bank_keys, bank_chunks, k, temperature)
-        diff = (pred - query_chunks[start:stop]).double()
-        abs_sum += float(diff.abs().sum())
-        sq_sum += float(diff.square().sum())
+        top_sim, top_idx = cosine_top_k(query_keys[start:stop], bank_keys, k)
+        for tau, acc in sums.items():
+            diff = (weighted_chunks(top_sim, top_idx, bank_chunks, tau) - query_chunks[start:stop]).double()
+            acc[0] += float(diff.abs().sum())
+            acc[1] += float(diff.square().sum())
     n_values = query_chunks.numel()
     return {
-        "chunk_mae": abs_sum / n_values,
-        "chunk_mse": sq_sum / n_values,
-        "n_queries": len(query_keys),
-        "n_bank": len(bank_keys),
-        "heldout_episodes": [int(e) for e in held],
+        tau: {
+            "chunk_mae": abs_sum / n_values,
+            "chunk_mse": sq_sum / n_values,
+            "n_queries": len(query_keys),
+            "n_bank": len(bank_keys),
+            "heldout_episodes": [int(e) for e in held],
+        }
+        for tau, (abs_sum, sq_sum) in sums.items()
     }
 
 
-def tau_nn_sweep(
+def heldout_retrieval_error(
     keys: Tensor,
     chunks: Tensor,
     episode_index: np.ndarray | Tensor,
     k: int,
-    tau_nn: float,
+    temperature: float,
     holdout_fraction: float = 0.1,
+    query_batch_size: int = 512,
 ) -> dict[str, Any]:
-    """`heldout_retrieval_error`'s chunk MAE at tau_nn x `TAU_FACTORS`, and the tau_nn with the lowest.
+    """`heldout_retrieval_errors` at one temperature."""
+    return heldout_retrieval_errors(
+        keys, chunks, episode_index, k, (temperature,), holdout_fraction, query_batch_size
+    )[temperature]
+
+
+def sweep_temperatures(tau_nn: float) -> tuple[float, ...]:
+    """tau_nn x `TAU_FACTORS`: powers of two, so each is exact and the factor-1 entry is tau_nn itself."""
+    return tuple(tau_nn * f for f in TAU_FACTORS)
+
+
+def tau_nn_sweep(errors: Mapping[float, dict[str, Any]]) -> dict[str, Any]:
+    """The chunk MAE of `heldout_retrieval_errors` per temperature, and the tau_nn with the lowest.
 
     tau_nn only weights the retrieved neighbours, so it can be chosen after training, at no cost to the
-    encoder: this is the validation choice the paper makes (from {0.01, 0.02}), over a wider grid.
+    encoder: this is the validation choice the paper makes (from {0.01, 0.02}), over a wider grid
+    (`sweep_temperatures`).
     """
-    errors = {  # the factors are powers of two: tau_nn * f is exact, and f = 1 is the configured tau_nn itself
-        tau: heldout_retrieval_error(keys, chunks, episode_index, k, tau, holdout_fraction)["chunk_mae"]
-        for tau in (tau_nn * f for f in TAU_FACTORS)
-    }
+    maes = {tau: err["chunk_mae"] for tau, err in errors.items()}
     return {
-        "chunk_mae": {f"{tau:g}": err for tau, err in errors.items()},
-        "best_tau_nn": min(errors, key=errors.get),
+        "chunk_mae": {f"{tau:g}": mae for tau, mae in maes.items()},
+        "best_tau_nn": min(maes, key=maes.get),
     }
 
 

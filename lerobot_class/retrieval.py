@@ -18,16 +18,23 @@ def weighted_chunks(top_sim: Tensor, top_idx: Tensor, chunks: Tensor, temperatur
     return torch.einsum("bk,bkta->bta", weights.to(chunks.dtype), chunks[top_idx])
 
 
-def knn_action_chunk(query: Tensor, keys: Tensor, chunks: Tensor, k: int, temperature: float) -> Tensor:
-    """(B, T, A) chunks: sum_i softmax(cos_i / temperature) * chunk_i over the k most cosine-similar keys.
+def cosine_top_k(query: Tensor, keys: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """(similarities, rows) of the k most cosine-similar keys per query, best first; k is clipped to N.
 
-    query (B, D) and keys (N, D) are L2-normalised here; chunks (N, T, A). k is clipped to N.
+    query (B, D) and keys (N, D) are L2-normalised here.
     """
     if keys.shape[0] == 0:
         raise ValueError("The retrieval bank is empty: build it (`lerobot-class bank ...`) before acting.")
     sim = F.normalize(query, dim=-1) @ F.normalize(keys, dim=-1).T  # (B, N) cosine similarities
-    top_sim, top_idx = sim.topk(min(k, keys.shape[0]), dim=1)
-    return weighted_chunks(top_sim, top_idx, chunks, temperature)
+    return sim.topk(min(k, keys.shape[0]), dim=1)
+
+
+def knn_action_chunk(query: Tensor, keys: Tensor, chunks: Tensor, k: int, temperature: float) -> Tensor:
+    """(B, T, A) chunks: sum_i softmax(cos_i / temperature) * chunk_i over the k most cosine-similar keys.
+
+    query (B, D), keys (N, D) and chunks (N, T, A): `cosine_top_k`, then `weighted_chunks`.
+    """
+    return weighted_chunks(*cosine_top_k(query, keys, k), chunks, temperature)
 
 
 class FaissBankIndex:

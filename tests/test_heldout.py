@@ -15,7 +15,9 @@ from lerobot_class.heldout import (
     HELDOUT_FILE,
     heldout_episodes,
     heldout_retrieval_error,
+    heldout_retrieval_errors,
     heldout_skip_reason,
+    sweep_temperatures,
     tau_nn_sweep,
 )
 
@@ -72,7 +74,11 @@ def test_tau_sweep_equals_the_literal_loop_at_each_temperature():
     keys = torch.randn(len(episode_index), 4, generator=g, dtype=torch.float64)
     chunks = torch.tanh(keys[:, :2]).unsqueeze(1).repeat(1, 3, 1)
     chunks = chunks + 0.3 * torch.randn(chunks.shape, generator=g, dtype=torch.float64)
-    sweep = tau_nn_sweep(keys, chunks, episode_index, k=5, tau_nn=0.2, holdout_fraction=0.25)
+    swept = heldout_retrieval_errors(
+        keys, chunks, episode_index, k=5, temperatures=sweep_temperatures(0.2), holdout_fraction=0.25,
+        query_batch_size=7,
+    )  # fmt: skip
+    sweep = tau_nn_sweep(swept)
     assert list(sweep["chunk_mae"]) == ["0.05", "0.1", "0.2", "0.4"]
     literal = {
         tau: literal_heldout_error(keys, chunks, episode_index, {6, 7}, k=5, tau=float(tau))[0]
@@ -82,8 +88,17 @@ def test_tau_sweep_equals_the_literal_loop_at_each_temperature():
         assert err == pytest.approx(literal[tau], rel=1e-9), tau
     assert sweep["best_tau_nn"] == float(min(literal, key=literal.get))
     assert len({round(e, 6) for e in literal.values()}) == 4  # the temperatures do differ here
+    # One search weighted four ways gives each temperature's figure of its own run.
+    for tau, out in swept.items():
+        alone = heldout_retrieval_error(keys, chunks, episode_index, 5, tau, 0.25)
+        assert out.keys() == alone.keys() and out["heldout_episodes"] == alone["heldout_episodes"]
+        for name in ("chunk_mae", "chunk_mse", "n_queries", "n_bank"):
+            assert out[name] == pytest.approx(alone[name], rel=1e-12), (tau, name)
     # A temperature with more digits than the JSON keys show: the sweep still runs at it, not at a rounding.
-    odd = tau_nn_sweep(keys, chunks, episode_index, k=5, tau_nn=0.0123456789, holdout_fraction=0.25)
+    assert 0.0123456789 in sweep_temperatures(0.0123456789)
+    odd = tau_nn_sweep(
+        heldout_retrieval_errors(keys, chunks, episode_index, 5, sweep_temperatures(0.0123456789))
+    )
     assert odd["best_tau_nn"] in {0.0123456789 * f for f in (0.25, 0.5, 1.0, 2.0)}
 
 

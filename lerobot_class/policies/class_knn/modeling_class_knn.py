@@ -31,9 +31,10 @@ from ...heldout import (
     HELDOUT_FILE,
     heldout_log_metrics,
     heldout_report,
-    heldout_retrieval_error,
+    heldout_retrieval_errors,
     heldout_skip_reason,
     log_heldout_report,
+    sweep_temperatures,
     tau_nn_sweep,
 )
 from ...loss import soft_info_nce
@@ -269,29 +270,22 @@ class ClassKnnPolicy(PreTrainedPolicy):
             logger.warning("Held-out retrieval metric skipped: %s", why)
             return
 
-        def metric(keys: Tensor) -> dict[str, Any]:
-            return heldout_retrieval_error(
-                keys, self.bank_chunks, frames.episode_index, cfg.k_nn, cfg.tau_nn, cfg.heldout_fraction
+        def metric(keys: Tensor, temperatures: tuple[float, ...]) -> dict[float, dict[str, Any]]:
+            return heldout_retrieval_errors(
+                keys, self.bank_chunks, frames.episode_index, cfg.k_nn, temperatures, cfg.heldout_fraction
             )
 
-        trained = metric(self.bank_keys)
+        swept = metric(self.bank_keys, sweep_temperatures(cfg.tau_nn))  # holds cfg.tau_nn itself
         if self._heldout_untrained is None and self._initial_encoder_state is not None:
-            self._heldout_untrained = metric(self._untrained_bank_keys())
+            self._heldout_untrained = metric(self._untrained_bank_keys(), (cfg.tau_nn,))[cfg.tau_nn]
         report = heldout_report(
-            trained,
+            swept[cfg.tau_nn],
             self._heldout_untrained,  # None if heldout_fraction was 0 when the policy was built
             holdout_fraction=cfg.heldout_fraction,
             k=cfg.k_nn,
             temperature=cfg.tau_nn,
             ema_step=int(self.ema.step) if self.ema is not None else None,
-            tau_sweep=tau_nn_sweep(
-                self.bank_keys,
-                self.bank_chunks,
-                frames.episode_index,
-                cfg.k_nn,
-                cfg.tau_nn,
-                cfg.heldout_fraction,
-            ),
+            tau_sweep=tau_nn_sweep(swept),
         )
         write_json(save_directory / HELDOUT_FILE, report)
         # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
