@@ -48,13 +48,20 @@ def train(repo_id: str, root: Path, out: Path, *extra: str, with_output: bool = 
     return (ckpt, proc) if with_output else ckpt
 
 
+# The env types the plugin adds: evaluated as on a machine with 3+ cores, where LeRobot's default
+# `--eval.batch_size` (0.7 x the CPU count) runs them in async forkserver workers.
+PROJECT_ENV_TYPES = {"pusht_rand_color", "aloha_fast", "aloha_dyn_cam", "fetch_push", "fetch_push_dyn_cam"}
+
+
 def evaluate(ckpt: Path, out: Path, *env_args: str) -> dict:
+    env_type = next(a.split("=", 1)[1] for a in env_args if a.startswith("--env.type="))
+    n = 2 if env_type in PROJECT_ENV_TYPES else 1  # LeRobot 0.6's stock pusht / aloha fail in async workers
     run([
-        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_args, "--eval.n_episodes=1",
-        "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}",
+        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_args, f"--eval.n_episodes={n}",
+        f"--eval.batch_size={n}", "--eval.use_async_envs=true", "--policy.device=cpu", f"--output_dir={out}",
     ])  # fmt: skip
     info = json.loads((out / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
+    assert info["overall"]["n_episodes"] == n
     return info
 
 
@@ -89,7 +96,7 @@ def aloha_ckpt(aloha_dataset, tmp_path_factory):
 def test_train_then_eval_pusht(pusht_ckpt, env_type, tmp_path):
     info = evaluate(pusht_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=10")
     overall = info["overall"]
-    assert info["per_group"][env_type]["n_episodes"] == 1
+    assert info["per_group"][env_type]["n_episodes"] == info["overall"]["n_episodes"]
     # Push-T's reward is min(coverage / 0.95, 1) and success is coverage > 0.95: the two must agree.
     assert overall["pc_success"] == (100.0 if overall["avg_max_reward"] >= 1.0 else 0.0)
     assert 0.0 <= overall["avg_max_reward"] <= overall["avg_sum_reward"] <= 10 * overall["avg_max_reward"]
@@ -102,7 +109,7 @@ def test_train_then_eval_pusht(pusht_ckpt, env_type, tmp_path):
 def test_train_then_eval_aloha(aloha_ckpt, env_type, tmp_path):
     info = evaluate(aloha_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.task=AlohaTransferCube-v0",
                     "--env.episode_length=5")  # fmt: skip
-    assert info["per_group"][env_type]["n_episodes"] == 1
+    assert info["per_group"][env_type]["n_episodes"] == info["overall"]["n_episodes"]
 
 
 @pytest.mark.slow
@@ -170,7 +177,7 @@ def test_train_then_eval_fetch(env_type, tmp_path_factory, tmp_path):
            driver="random")  # fmt: skip
     ckpt = train("local/fetch_tiny", root, tmp_path / "train", "--policy.resize_shape=[48,48]")
     info = evaluate(ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=5")
-    assert info["per_group"][env_type]["n_episodes"] == 1
+    assert info["per_group"][env_type]["n_episodes"] == info["overall"]["n_episodes"]
 
 
 def test_record_push_to_hub_keeps_our_card(tmp_path, monkeypatch):

@@ -1,6 +1,6 @@
 """The instruction of each task: the ``task`` its recorded frames carry and its env's ``task_description``.
 
-lerobot-eval reads ``task_description`` from every sub-env with ``env.call``; under an ``AsyncVectorEnv``
+lerobot-eval reads ``task_description`` and ``task`` from every sub-env; under an ``AsyncVectorEnv``
 (``--eval.batch_size`` > 1, LeRobot's default on machines with 3+ cores) a missing attribute kills the
 worker, so each of the project's envs has one, and recording and evaluation share these strings.
 """

@@ -149,6 +149,11 @@ class FetchImageEnv(gym.Wrapper):
         return "rgb_array"
 
     @property
+    def task(self) -> str:
+        """The task's name (lerobot-eval checks every sub-env has ``task`` and ``task_description``)."""
+        return "fetch_push"
+
+    @property
     def task_description(self) -> str:
         """lerobot-eval's ``observation["task"]`` (see ``descriptions``: async eval workers need it)."""
         return descriptions.FETCH_PUSH

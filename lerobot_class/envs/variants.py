@@ -49,8 +49,9 @@ def sample_distinct_colors(
 class PushTRandColor(_EpisodeRng):
     """Random per-episode colours for gym_pusht's background, goal, T block and agent."""
 
-    #: lerobot-eval's ``observation["task"]`` (gym_pusht has none; see ``descriptions``).
+    #: lerobot-eval reads both from every sub-env (gym_pusht has neither; see ``descriptions``).
     task_description = descriptions.PUSHT
+    task = "pusht"
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
