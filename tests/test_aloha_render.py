@@ -245,7 +245,7 @@ def test_train_and_eval_at_reduced_size(tmp_path):
     assert config["input_features"]["observation.images.top"]["shape"] == [3, 96, 128]
     info = evaluate(ckpt, tmp_path / "eval", "--env.type=aloha_fast", "--env.task=AlohaTransferCube-v0",
                     "--env.observation_height=96", "--env.observation_width=128", "--env.episode_length=5")  # fmt: skip
-    assert info["per_group"]["aloha_fast"]["n_episodes"] == 1
+    assert info["per_group"]["aloha_fast"]["n_episodes"] == info["overall"]["n_episodes"] == 2  # 2 async envs
 
 
 def test_render_is_the_frame_the_policy_saw():
