@@ -50,7 +50,17 @@ def train(repo_id: str, root: Path, out: Path, *extra: str, with_output: bool = 
 
 # The env types the plugin adds: evaluated as on a machine with 3+ cores, where LeRobot's default
 # `--eval.batch_size` (0.7 x the CPU count) runs them in async forkserver workers.
-PROJECT_ENV_TYPES = {"pusht_rand_color", "aloha_fast", "aloha_dyn_cam", "fetch_push", "fetch_push_dyn_cam"}
+def _project_env_types() -> set[str]:
+    from lerobot.envs.configs import EnvConfig
+
+    from lerobot_class.envs.configs import _ProjectEnv
+
+    return {
+        t for t in EnvConfig.get_known_choices() if issubclass(EnvConfig.get_choice_class(t), _ProjectEnv)
+    }
+
+
+PROJECT_ENV_TYPES = _project_env_types()
 
 
 def evaluate(ckpt: Path, out: Path, *env_args: str) -> dict:

@@ -206,6 +206,47 @@ def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_met
     assert same["untrained"]["chunk_mae"] == pytest.approx(saved["untrained"]["chunk_mae"], rel=1e-5)
 
 
+def test_tau_nn_from_heldout_saves_the_sweeps_best(pusht_dataset, pusht_meta, tmp_path):
+    """The checkpoint acts with the swept temperature of lowest held-out error (a literal argmin over
+    `heldout_retrieval_error` at each temperature); the grid stays centred on the starting tau_nn."""
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+
+    repo_id, root = pusht_dataset
+    cfg = dict(k_nn=3, tau_nn=0.5, use_state_in_keys=False, tau_nn_from_heldout=True)
+    torch.manual_seed(0)
+    policy = ClassKnnPolicy(tiny_config(pusht_meta, **cfg), dataset_meta=pusht_meta)
+    with torch.no_grad():
+        for p in policy.encoder.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    policy.update()
+    policy.save_pretrained(tmp_path / "ckpt")
+
+    episodes = dataset_episode_index(repo_id, root)
+    grid = (0.125, 0.25, 0.5, 1.0)  # 0.5 x 1/4 .. 2
+    errors = {
+        tau: heldout_retrieval_error(policy.bank_keys, policy.bank_chunks, episodes, k=3, temperature=tau)
+        for tau in grid
+    }
+    best = min(grid, key=lambda tau: errors[tau]["chunk_mae"])
+    assert best != 0.5, "the test needs a best temperature other than the starting one"
+    saved_cfg = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    report = json.loads((tmp_path / "ckpt" / HELDOUT_FILE).read_text())
+    assert saved_cfg["tau_nn"] == best and report["tau_nn_selected"] == best
+    assert ClassKnnConfig.from_pretrained(tmp_path / "ckpt").tau_nn == best
+    # The report's trained figure stays at the starting temperature, so checkpoints compare.
+    assert report["tau_nn"] == 0.5
+    assert report["trained"]["chunk_mae"] == pytest.approx(errors[0.5]["chunk_mae"], rel=1e-5)
+
+    policy.save_pretrained(tmp_path / "again")  # tau_nn is now `best`: the grid must not move with it
+    again = json.loads((tmp_path / "again" / HELDOUT_FILE).read_text())
+    assert set(again["tau_nn_sweep"]["chunk_mae"]) == {f"{t:g}" for t in grid}
+
+
+def test_tau_nn_from_heldout_needs_the_heldout_split(pusht_meta):
+    with pytest.raises(ValueError, match="heldout_fraction"):
+        tiny_config(pusht_meta, heldout_fraction=0.0, tau_nn_from_heldout=True)
+
+
 def test_disabled_with_fraction_zero(pusht_meta, tmp_path):
     from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
@@ -228,10 +269,17 @@ def test_lerobot_train_writes_the_metric_at_every_checkpoint(pusht_dataset, tmp_
         "--policy.device=cpu", "--batch_size=8", "--steps=3", "--save_freq=2", "--log_freq=1",
         "--num_workers=0", f"--output_dir={out}", "--policy.pair_quantile=0.05", "--policy.k_nn=4",
         "--policy.spatial_softmax_num_keypoints=8", "--policy.resize_shape=[48,48]",
+        "--policy.tau_nn_from_heldout=true",
     ])  # fmt: skip
     figures = {}
     for step in ("000002", "000003"):
-        saved = json.loads((out / "checkpoints" / step / "pretrained_model" / HELDOUT_FILE).read_text())
+        ckpt = out / "checkpoints" / step / "pretrained_model"
+        saved = json.loads((ckpt / HELDOUT_FILE).read_text())
+        # The checkpoint (policy and train config) acts with the sweep's best temperature.
+        best = saved["tau_nn_sweep"]["best_tau_nn"]
+        assert saved["tau_nn_selected"] == best and saved["tau_nn"] == 0.01
+        assert json.loads((ckpt / "config.json").read_text())["tau_nn"] == best
+        assert json.loads((ckpt / "train_config.json").read_text())["policy"]["tau_nn"] == best
         for name in ("trained", "untrained"):
             assert math.isfinite(saved[name]["chunk_mae"]) and saved[name]["chunk_mae"] > 0
             assert saved[name]["n_queries"] == 24 and saved[name]["n_bank"] == 48

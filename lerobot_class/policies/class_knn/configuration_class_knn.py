@@ -118,6 +118,9 @@ class ClassKnnConfig(PreTrainedConfig):
         heldout_fraction: at every checkpoint, the last `heldout_fraction` of episodes (at least one) are
             retrieved against a bank of the others; the kNN chunk error of the trained and of the untrained
             encoder goes to `heldout_retrieval.json` and the training log (0 disables it).
+        tau_nn_from_heldout: at every checkpoint, set tau_nn to the temperature of the held-out sweep
+            (tau_nn x 1/4 .. 2, around the run's starting tau_nn) with the lowest chunk error, so the saved
+            checkpoint acts with it (needs heldout_fraction > 0; off: the configured tau_nn, as the paper).
     """
 
     n_obs_steps: int = 1
@@ -179,6 +182,7 @@ class ClassKnnConfig(PreTrainedConfig):
     bank_batch_size: int = 64
     bank_num_workers: int = 0
     heldout_fraction: float = 0.1
+    tau_nn_from_heldout: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -194,6 +198,11 @@ class ClassKnnConfig(PreTrainedConfig):
             raise ValueError(f"crop_ratio must be in (0, 1], got {self.crop_ratio}.")
         if self.k_nn < 1 or self.tau_nn <= 0 or self.temperature <= 0:
             raise ValueError("k_nn must be >= 1 and tau_nn, temperature > 0.")
+        if self.tau_nn_from_heldout and self.heldout_fraction <= 0:
+            raise ValueError(
+                "tau_nn_from_heldout chooses tau_nn by the held-out retrieval error: set "
+                "--policy.heldout_fraction > 0 (e.g. 0.1), or --policy.tau_nn_from_heldout=false."
+            )
         if self.retrieval_index not in RETRIEVAL_INDEXES:
             raise ValueError(
                 f"retrieval_index must be one of {RETRIEVAL_INDEXES}, got {self.retrieval_index!r}."

@@ -112,6 +112,9 @@ class ClassKnnPolicy(PreTrainedPolicy):
             }
         self._heldout_untrained: dict[str, Any] | None = None
         self._heldout_log: dict[str, float] = {}
+        # The temperature grid of the held-out sweep stays centred on the tau_nn the run started from,
+        # even after `tau_nn_from_heldout` has set config.tau_nn to a checkpoint's best.
+        self._tau_nn_base = config.tau_nn
         self.reset()
 
     def _state_to_action_scale(self) -> Tensor:
@@ -248,18 +251,24 @@ class ClassKnnPolicy(PreTrainedPolicy):
             self.refresh_bank()
             if state_dict is not None:
                 state_dict = {**state_dict, **{k: getattr(self, k) for k in BANK_KEYS}}
-        super()._save_pretrained(save_directory, state_dict=state_dict)
+        report = None
         if self._dataset_meta is not None and self.config.heldout_fraction > 0:
-            self._save_heldout_metric(Path(save_directory))
+            report = self._heldout_metric()
+        if report is not None and self.config.tau_nn_from_heldout:
+            self._select_tau_nn(report)  # before config.json is written: the checkpoint acts with it
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        if report is not None:
+            write_json(Path(save_directory) / HELDOUT_FILE, report)
 
     # ------------------------------------------------------------------------------ learning signal
-    def _save_heldout_metric(self, save_directory: Path) -> None:
-        """Held-out kNN chunk error of the current bank and of the untrained encoder, beside the weights.
+    def _heldout_metric(self) -> dict[str, Any] | None:
+        """Held-out kNN chunk error of the current bank and of the untrained encoder (None if it cannot be had).
 
         The bank was just re-encoded from the training dataset (rows in dataset order), so the trained
-        figure costs one similarity search; the untrained one costs one extra encoding pass, once.
+        figure and its temperature sweep cost one similarity search; the untrained one costs one extra
+        encoding pass, once. Both are at the run's starting tau_nn, so checkpoints compare.
         """
-        frames, cfg = self._frames, self.config
+        frames, cfg, tau = self._frames, self.config, self._tau_nn_base
         n = self.bank_keys.shape[0]
         why = (
             "no training dataset"
@@ -268,30 +277,41 @@ class ClassKnnPolicy(PreTrainedPolicy):
         )
         if why is not None:
             logger.warning("Held-out retrieval metric skipped: %s", why)
-            return
+            return None
 
         def metric(keys: Tensor, temperatures: tuple[float, ...]) -> dict[float, dict[str, Any]]:
             return heldout_retrieval_errors(
                 keys, self.bank_chunks, frames.episode_index, cfg.k_nn, temperatures, cfg.heldout_fraction
             )
 
-        swept = metric(self.bank_keys, sweep_temperatures(cfg.tau_nn))  # holds cfg.tau_nn itself
+        swept = metric(self.bank_keys, sweep_temperatures(tau))  # holds tau itself
         if self._heldout_untrained is None and self._initial_encoder_state is not None:
-            self._heldout_untrained = metric(self._untrained_bank_keys(), (cfg.tau_nn,))[cfg.tau_nn]
+            self._heldout_untrained = metric(self._untrained_bank_keys(), (tau,))[tau]
         report = heldout_report(
-            swept[cfg.tau_nn],
+            swept[tau],
             self._heldout_untrained,  # None if heldout_fraction was 0 when the policy was built
             holdout_fraction=cfg.heldout_fraction,
             k=cfg.k_nn,
-            temperature=cfg.tau_nn,
+            temperature=tau,
             ema_step=int(self.ema.step) if self.ema is not None else None,
             tau_sweep=tau_nn_sweep(swept),
         )
-        write_json(save_directory / HELDOUT_FILE, report)
         # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
         distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
         self._heldout_log = {} if distributed else heldout_log_metrics(report)
         log_heldout_report(report)
+        return report
+
+    def _select_tau_nn(self, report: dict[str, Any]) -> None:
+        """config.tau_nn := the sweep's temperature with the lowest held-out chunk error (validation, as the
+        paper chooses tau_nn per task); the report records the choice."""
+        best = report["tau_nn_sweep"]["best_tau_nn"]
+        if best != self.config.tau_nn:
+            logger.info(
+                "tau_nn %g -> %g: the lowest held-out chunk error of the sweep", self.config.tau_nn, best
+            )
+        self.config.tau_nn = best
+        report["tau_nn_selected"] = best
 
     @torch.no_grad()
     def _untrained_bank_keys(self) -> Tensor:
