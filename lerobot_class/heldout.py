@@ -192,8 +192,14 @@ def log_heldout_report(report: dict[str, Any]) -> None:
     sweep = report.get("tau_nn_sweep")
     if sweep is not None and sweep["best_tau_nn"] != report["tau_nn"]:
         errors = ", ".join(f"{tau} {err:.4f}" for tau, err in sweep["chunk_mae"].items())
+        best = sweep["best_tau_nn"]
+        how = (
+            "this checkpoint acts with it (tau_nn_from_heldout)"
+            if report.get("tau_nn_selected") == best
+            else f"tau_nn only weights the retrieved neighbours: act with it by adding --policy.tau_nn={best:g} "
+            "to lerobot-eval, or train with --policy.tau_nn_from_heldout=true"
+        )
         logger.info(
-            "Held-out chunk MAE by tau_nn: %s; the lowest is at tau_nn=%g (configured %g). tau_nn only weights "
-            "the retrieved neighbours: act with it by adding --policy.tau_nn=%g to lerobot-eval.",
-            errors, sweep["best_tau_nn"], report["tau_nn"], sweep["best_tau_nn"],
+            "Held-out chunk MAE by tau_nn: %s; the lowest is at tau_nn=%g (starting %g): %s.",
+            errors, best, report["tau_nn"], how,
         )  # fmt: skip

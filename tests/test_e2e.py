@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "PYTHONWARNINGS": "ignore"}
@@ -174,6 +175,41 @@ def test_online_pair_mode_trains(pusht_dataset, tmp_path):
     # The positives came from the online statistics, and the contrastive loss was logged.
     log = proc.stdout + proc.stderr
     assert "Online pairs: threshold" in log and "from 64 sampled frames" in log
+
+
+@pytest.mark.slow
+def test_lerobot_train_on_two_processes(pusht_dataset, pusht_meta, tmp_path):
+    """lerobot-train under torchrun (2 CPU processes, gloo; `accelerate launch --multi_gpu` starts the same
+    on GPUs): both ranks train on one pair cache file, equal to a single-process build, and the checkpoint
+    written by rank 0 acts with the held-out best tau_nn."""
+    from conftest import tiny_config
+
+    from lerobot_class.data import load_dataset_pairs
+
+    repo_id, root = pusht_dataset
+    cache_dir, out = tmp_path / "pairs", tmp_path / "train"
+    proc = run([
+        str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),
+        "--policy.type=class_knn", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+        "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null", "--policy.device=cpu",
+        "--batch_size=8", "--steps=2", "--save_freq=2", "--num_workers=0", f"--output_dir={out}",
+        "--policy.pair_quantile=0.05", "--policy.k_nn=4", "--policy.spatial_softmax_num_keypoints=8",
+        "--policy.resize_shape=[32,32]", f"--policy.pair_cache_dir={cache_dir}",
+        "--policy.tau_nn_from_heldout=true",
+    ])  # fmt: skip
+    assert "Effective batch size: 8 x 2 = 16" in proc.stdout + proc.stderr  # two ranks trained
+    files = sorted(p.name for p in cache_dir.iterdir())
+    assert len(files) == 1 and files[0].endswith(".npz"), files  # one cache, no leftover temporary file
+    _, single = load_dataset_pairs(
+        tiny_config(pusht_meta, pair_cache_dir=str(tmp_path / "single")), pusht_meta
+    )
+    _, shared = load_dataset_pairs(tiny_config(pusht_meta, pair_cache_dir=str(cache_dir)), pusht_meta)
+    np.testing.assert_array_equal(shared.i, single.i)
+    np.testing.assert_array_equal(shared.j, single.j)
+    np.testing.assert_array_equal(shared.weight, single.weight)
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    report = json.loads((ckpt / "heldout_retrieval.json").read_text())
+    assert json.loads((ckpt / "config.json").read_text())["tau_nn"] == report["tau_nn_sweep"]["best_tau_nn"]
 
 
 @pytest.mark.slow

@@ -254,8 +254,10 @@ class ClassKnnPolicy(PreTrainedPolicy):
         report = None
         if self._dataset_meta is not None and self.config.heldout_fraction > 0:
             report = self._heldout_metric()
-        if report is not None and self.config.tau_nn_from_heldout:
-            self._select_tau_nn(report)  # before config.json is written: the checkpoint acts with it
+        if report is not None:
+            if self.config.tau_nn_from_heldout:
+                self._select_tau_nn(report)  # before config.json is written: the checkpoint acts with it
+            log_heldout_report(report)
         super()._save_pretrained(save_directory, state_dict=state_dict)
         if report is not None:
             write_json(Path(save_directory) / HELDOUT_FILE, report)
@@ -299,17 +301,12 @@ class ClassKnnPolicy(PreTrainedPolicy):
         # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
         distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
         self._heldout_log = {} if distributed else heldout_log_metrics(report)
-        log_heldout_report(report)
         return report
 
     def _select_tau_nn(self, report: dict[str, Any]) -> None:
         """config.tau_nn := the sweep's temperature with the lowest held-out chunk error (validation, as the
         paper chooses tau_nn per task); the report records the choice."""
         best = report["tau_nn_sweep"]["best_tau_nn"]
-        if best != self.config.tau_nn:
-            logger.info(
-                "tau_nn %g -> %g: the lowest held-out chunk error of the sweep", self.config.tau_nn, best
-            )
         self.config.tau_nn = best
         report["tau_nn_selected"] = best
 
