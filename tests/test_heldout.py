@@ -158,6 +158,14 @@ def test_skip_reason_names_a_bank_out_of_dataset_order_or_a_single_episode():
     assert "heldout_fraction=0" in heldout_skip_reason(4, np.arange(4), np.zeros(4, dtype=int))
 
 
+def _pretend_training(policy) -> None:
+    """Stand-in for training, no loss: move the encoder's weights; the EMA's first update copies them."""
+    with torch.no_grad():
+        for p in policy.encoder.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    policy.update()
+
+
 def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_meta, tmp_path):
     """The untrained figure is that of a twin policy with the same initial weights that never trained."""
     from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
@@ -169,10 +177,7 @@ def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_met
     policy = ClassKnnPolicy(tiny_config(pusht_meta, **cfg), dataset_meta=pusht_meta)
     torch.manual_seed(0)
     twin = ClassKnnPolicy(tiny_config(pusht_meta, **cfg), dataset_meta=pusht_meta)
-    with torch.no_grad():  # "training": move the weights; the EMA's first update copies them
-        for p in policy.encoder.parameters():
-            p.add_(0.5 * torch.randn_like(p))
-    policy.update()
+    _pretend_training(policy)
 
     rng = torch.get_rng_state()
     policy._untrained_bank_keys()
@@ -215,10 +220,7 @@ def test_tau_nn_from_heldout_saves_the_sweeps_best(pusht_dataset, pusht_meta, tm
     cfg = dict(k_nn=3, tau_nn=0.5, use_state_in_keys=False, tau_nn_from_heldout=True)
     torch.manual_seed(0)
     policy = ClassKnnPolicy(tiny_config(pusht_meta, **cfg), dataset_meta=pusht_meta)
-    with torch.no_grad():
-        for p in policy.encoder.parameters():
-            p.add_(0.5 * torch.randn_like(p))
-    policy.update()
+    _pretend_training(policy)
     policy.save_pretrained(tmp_path / "ckpt")
 
     episodes = dataset_episode_index(repo_id, root)

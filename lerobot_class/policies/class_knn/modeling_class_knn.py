@@ -251,9 +251,7 @@ class ClassKnnPolicy(PreTrainedPolicy):
             self.refresh_bank()
             if state_dict is not None:
                 state_dict = {**state_dict, **{k: getattr(self, k) for k in BANK_KEYS}}
-        report = None
-        if self._dataset_meta is not None and self.config.heldout_fraction > 0:
-            report = self._heldout_metric()
+        report = self._heldout_metric()
         if report is not None:
             if self.config.tau_nn_from_heldout:
                 self._select_tau_nn(report)  # before config.json is written: the checkpoint acts with it
@@ -264,13 +262,15 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------ learning signal
     def _heldout_metric(self) -> dict[str, Any] | None:
-        """Held-out kNN chunk error of the current bank and of the untrained encoder (None if it cannot be had).
+        """Held-out kNN chunk error of the current bank and of the untrained encoder (None if off or impossible).
 
         The bank was just re-encoded from the training dataset (rows in dataset order), so the trained
         figure and its temperature sweep cost one similarity search; the untrained one costs one extra
         encoding pass, once. Both are at the run's starting tau_nn, so checkpoints compare.
         """
         frames, cfg, tau = self._frames, self.config, self._tau_nn_base
+        if self._dataset_meta is None or cfg.heldout_fraction <= 0:
+            return None  # built for acting (from_pretrained), or the metric is off
         n = self.bank_keys.shape[0]
         why = (
             "no training dataset"
