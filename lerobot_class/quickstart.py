@@ -39,13 +39,15 @@ PRESETS: dict[str, Preset] = {
     # 100 FetchPush demos are ~2.5k frames (the expert succeeds in ~25 steps). Keys are the image features
     # alone: with the gripper state in the key, retrieval follows the gripper and ignores the block and goal
     # (25 % vs 15 % success measured here). The paper's k_nn 64, re-planning every 4 steps. A trunk cut after
-    # its third stage at 64x64, batch 32 and quantile 0.05 (~1.5 positives per anchor) train 1200 steps in
-    # ~5 min in fp32 on 2 cores, a third of the whole ResNet-18 at batch 64 and quantile 0.025, at the same
-    # success within noise (26 % of 300 episodes against 28-30 % of 50, README "The quickstart"). 50
-    # evaluation episodes (~45 s each way) make the two rates comparable; 20 leave a +-10-point noise.
+    # its second stage (stride 8: a 7x7 keypoint grid at the 57x57 crop, where the block is ~3 px and a 3-stage
+    # trunk sees a 4x4 grid) at 64x64, batch 32 and quantile 0.05 (~1.5 positives per anchor) trains 1200
+    # steps in ~3.6 min in fp32 on 2 cores: 31 % of 400 episodes over two training seeds, against 26 % for
+    # the 3-stage trunk (~5.2 min) and 28-30 % of 50 for the whole ResNet-18 (~24 min; README "The
+    # quickstart"). 50 evaluation episodes (~45 s each way) make the two rates comparable; 20 leave a
+    # +-10-point noise.
     "fetch_push": Preset(
         episodes=100, steps=1200, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
-        policy_args=("--policy.resize_shape=[64,64]", "--policy.resnet_stages=3", "--policy.k_nn=64",
+        policy_args=("--policy.resize_shape=[64,64]", "--policy.resnet_stages=2", "--policy.k_nn=64",
                      "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
     ),
