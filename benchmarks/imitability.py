@@ -22,6 +22,9 @@ circle of angle x / L (one scale for all, in the task's units) instead of min-ma
 similarity ranks neighbours by their distance in pixels: min-max made a block turn of one radian count as
 much as ~225 px of travel.
 
+FetchPush's relative key (`--tasks fetch_push --key relative`): the block minus the gripper and the goal minus
+the block, what the expert acts on; the absolute key lists gripper, block and goal positions.
+
 Mirror twins (`--mirror`, Push-T): the bank also holds every demonstration reflected across the goal's axis
 (`lerobot_class.demos.pusht_mirror`, what `lerobot-class mirror` does to a dataset): 2N demonstrations from N
 recordings.
@@ -68,6 +71,10 @@ class StateTask:
         raise NotImplementedError
 
     markov_expert = False  # True: the expert can label states it did not reach itself (DART)
+
+    def features(self, keys: np.ndarray) -> np.ndarray:
+        """The bank's key features of stored states: the states themselves unless a task's key says otherwise."""
+        return keys
 
 
 class PushTTask(StateTask):
@@ -216,12 +223,20 @@ class AlohaTask(StateTask):
 
 
 class FetchPushTask(StateTask):
-    """gymnasium-robotics FetchPush-v4 without rendering; key = gripper xyz, block xyz, goal xy."""
+    """gymnasium-robotics FetchPush-v4 without rendering; stored state = gripper xyz, block xyz, goal xy.
+
+    `key="relative"`: what the expert acts on, the block minus the gripper (xyz) and the goal minus the block
+    (xy), in metres; a kNN over it matches neighbours wherever on the table they were.
+    """
 
     name, max_steps = "fetch_push", 50
     markov_expert = True
 
-    def __init__(self):
+    def __init__(self, key: str = "absolute"):
+        if key not in ("absolute", "relative"):
+            raise ValueError(f"FetchPush keys: absolute or relative, got {key!r}.")
+        self.key = key
+        self.name = "fetch_push" if key == "absolute" else "fetch_push (relative key)"
         import gymnasium as gym
 
         from lerobot_class.demos.fetch_expert import FetchPushExpert
@@ -233,6 +248,11 @@ class FetchPushTask(StateTask):
 
     def _key(self, obs: dict) -> np.ndarray:
         return np.concatenate([obs["observation"][:6], obs["desired_goal"][:2]])
+
+    def features(self, keys: np.ndarray) -> np.ndarray:
+        if self.key == "absolute":
+            return keys
+        return np.concatenate([keys[:, 3:6] - keys[:, 0:3], keys[:, 6:8] - keys[:, 3:5]], axis=1)
 
     def reset(self, seed: int) -> np.ndarray:
         obs, _ = self.env.reset(seed=seed)
@@ -254,7 +274,7 @@ def make_task(name: str, expert: str | None = None, key: str = "absolute") -> St
     if name == "aloha_transfer_cube":
         return AlohaTask()
     if name == "fetch_push":
-        return FetchPushTask()
+        return FetchPushTask(key)
     raise ValueError(f"Unknown task {name!r}; valid: pusht, aloha_transfer_cube, fetch_push.")
 
 
@@ -448,7 +468,8 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="a seconds-long smoke run")
     p.add_argument("--key", default="absolute", choices=("absolute", "relative", "error"),
                    help="Push-T key: absolute state, the block pose + the agent in the block's frame, or the "
-                        "block's pose error in its own axes + the agent in the block's frame")  # fmt: skip
+                        "block's pose error in its own axes + the agent in the block's frame; FetchPush "
+                        "(absolute or relative): block - gripper xyz and goal - block xy")  # fmt: skip
     p.add_argument("--length-scale", type=float, default=None,
                    help="keys on circles of angle x / L (task units, e.g. 150 px) instead of min-max")  # fmt: skip
     p.add_argument("--chunks", default="absolute", choices=("absolute", "agent", "block"),
@@ -485,8 +506,7 @@ def main() -> None:
                     sub = Demos(demos.keys[:n], demos.actions[:n], demos.tried, demos.seconds)
                     if args.mirror and isinstance(task, PushTTask):
                         sub = sub.with_mirror_twins(task)
-                    features = task.features if isinstance(task, PushTTask) else None
-                    bank = OracleBank.build(sub, args.chunk, frame, features, args.length_scale)
+                    bank = OracleBank.build(sub, args.chunk, frame, task.features, args.length_scale)
                     success, reward = evaluate_oracle(
                         task, bank, episodes, args.k, args.tau, args.n_action_steps
                     )

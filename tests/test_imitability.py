@@ -140,3 +140,29 @@ def test_length_scale_keys_retrieve_by_pixel_distance() -> None:
     chunk = actions[np.minimum(np.arange(nearest, nearest + 16), episode_end - 1)]
     expected = origin[1] + (chunk - origin[0]) @ rot[0] @ rot[1].T
     np.testing.assert_allclose(bank.act(query, k=1, tau=0.01), expected, atol=1e-6)
+
+
+def test_fetch_relative_key_is_the_expert_offsets_and_ignores_where_on_the_table() -> None:
+    """`--tasks fetch_push --key relative`: block - gripper (xyz) and goal - block (xy), read from the simulator;
+    a query translated as a whole retrieves what the untranslated one does (the absolute key loses it)."""
+    pytest.importorskip("gymnasium_robotics")
+    task = imitability.make_task("fetch_push", key="relative")
+    demos = imitability.record_demos(task, 2, dart=0.0, seed=0)
+    states = np.concatenate(demos.keys)
+    raw = task.env.unwrapped
+    obs = raw._get_obs()  # the last recorded episode's final state, as the simulator holds it
+    grip, block, goal = obs["observation"][0:3], obs["observation"][3:6], raw.goal
+    np.testing.assert_allclose(
+        task.features(task._key(obs)[None])[0], [*(block - grip), *(goal[:2] - block[:2])], atol=1e-12
+    )
+
+    relative = imitability.OracleBank.build(demos, chunk=16, features=task.features)
+    i = 5
+    shifted = states[i] + np.tile([0.15, -0.15, 0.0], 3)[:8]  # gripper, block and goal moved together
+    chunk = demos.actions[0][np.minimum(np.arange(i, i + 16), len(demos.actions[0]) - 1)]
+    np.testing.assert_allclose(relative.act(states[i], k=1, tau=0.01), chunk, atol=1e-6)  # itself
+    np.testing.assert_allclose(relative.act(shifted, k=1, tau=0.01), chunk, atol=1e-6)
+    absolute = imitability.OracleBank.build(demos, chunk=16)  # the same query under the absolute key
+    assert int(np.argmax(absolute.keys.numpy() @ absolute.embed(shifted[None])[0])) != i
+    with pytest.raises(ValueError, match="absolute or relative"):
+        imitability.make_task("fetch_push", key="error")
