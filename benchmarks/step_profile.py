@@ -4,7 +4,7 @@ The step is class_knn's own observation encoder (ResNet-18 with GroupNorm + spat
 noise) forward, the soft InfoNCE loss and backward, fp32, batch 64, at the dataset size and at the CPU
 preset. Variants, each timed in this run against the eager NCHW baseline: `channels_last` (the policy's
 flag), `torch.compile` of the encoder (inductor; its compile time is reported apart) and, another model,
-`resnet_stages=3` (the trunk without its last stage). The profiler's share of convolution kernels (forward +
+`resnet_stages=3` / `2` (the trunk without its last one / two stages; 2 is the quickstart's). The profiler's share of convolution kernels (forward +
 backward) says how much any fusion could save at best.
 
     python benchmarks/step_profile.py                 # 96x96 and 64x64, with torch.compile (~5 min on 2 cores)
@@ -103,6 +103,7 @@ def main() -> None:
     if not args.no_compile:
         variants["torch.compile (inductor)"] = (False, True, 4)
     variants["resnet_stages=3 (stride 16; another trunk)"] = (False, False, 3)
+    variants["resnet_stages=2 (stride 8; the quickstart's trunk)"] = (False, False, 2)
 
     lines = [
         f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "

@@ -67,7 +67,12 @@ def test_success_benchmark_tiny(tmp_path):
         ("pair_cache.py", ["speed-up", "recall"]),
         (
             "step_profile.py",
-            ["| channels_last |", "| resnet_stages=3 (stride 16; another trunk) |", "in convolution kernels"],
+            [
+                "| channels_last |",
+                "| resnet_stages=3 (stride 16; another trunk) |",
+                "| resnet_stages=2 (stride 8; the quickstart's trunk) |",
+                "in convolution kernels",
+            ],
         ),
         ("train_speed.py", ["| bf16+crop+CL |", "vs baseline", "NN is a positive"]),
     ],
