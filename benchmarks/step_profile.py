@@ -3,9 +3,9 @@
 The step is class_knn's own observation encoder (ResNet-18 with GroupNorm + spatial softmax, random crop +
 noise) forward, the soft InfoNCE loss and backward, fp32, batch 64, at the dataset size and at the CPU
 preset. Variants, each timed in this run against the eager NCHW baseline: `channels_last` (the policy's
-flag), `torch.compile` of the encoder (inductor; its compile time is reported apart) and, another model,
-`resnet_stages=3` / `2` (the trunk without its last one / two stages; 2 is the quickstart's). The profiler's share of convolution kernels (forward +
-backward) says how much any fusion could save at best.
+flag), `torch.compile` of the encoder (inductor; its compile time is reported apart) and, other models,
+`resnet_stages=3` / `2` (the trunk without its last one / two stages; 2 is the quickstart's). The profiler's
+share of convolution kernels (forward + backward) says how much any fusion could save at best.
 
     python benchmarks/step_profile.py                 # 96x96 and 64x64, with torch.compile (~5 min on 2 cores)
     python benchmarks/step_profile.py --no-compile    # eager variants only
