@@ -67,6 +67,12 @@ class RecordConfig:
     video: bool = True
     # Render the camera at (height, width), e.g. [120,160] (aloha_transfer_cube; default: the task's size).
     image_size: tuple[int, int] | None = None
+    # Shadow map size of aloha_transfer_cube's render (0: no shadows; default: scaled with the image). With
+    # multisamples 0 it renders ~4x faster on a CPU, a flatter image; evaluate with the same env flag.
+    shadow_size: int | None = None
+    # Anti-aliasing samples of aloha_transfer_cube's render (0: none; default: the stock 4); evaluate with the
+    # same env flag.
+    multisamples: int | None = None
     # Push the finished dataset (with its card) to the Hub as dataset.repo_id.
     push_to_hub: bool = False
 
@@ -257,6 +263,7 @@ def run_record(cfg: RecordConfig) -> int:
         push_to_hub=cfg.push_to_hub,
         image_size=cfg.image_size,
         video=cfg.video,
+        render={"shadow_size": cfg.shadow_size, "multisamples": cfg.multisamples},
     )
     print(json.dumps({**report.__dict__, "root": str(report.root)}))
     return 0

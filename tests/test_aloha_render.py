@@ -209,9 +209,71 @@ def test_cli_image_size_flag():
     _, cfg = parse(["record", "--task=aloha_transfer_cube", "--image_size=[120,160]"])
     assert cfg.image_size == (120, 160)
     assert parse(["record"])[1].image_size is None
+    _, cfg = parse(["record", "--task=aloha_transfer_cube", "--shadow_size=0", "--multisamples=0"])
+    assert (cfg.shadow_size, cfg.multisamples) == (0, 0)
     for bad in ("[120]", "[0,160]", "[a,b]"):
         with pytest.raises(SystemExit, match="image_size"):
             parse(["record", f"--image_size={bad}"])
+
+
+def test_flat_render_changes_pixels_not_physics():
+    """No shadows and no anti-aliasing: the same physics step for step, the same scene, harder edges."""
+    seed, actions = 2, plan_transfer_cube(2).joint_actions[:20]
+    size = dict(observation_height=SMALL[0], observation_width=SMALL[1])
+    default = make_aloha_env(**size)
+    flat = make_aloha_env(shadow_size=0, multisamples=0, **size)
+    d_quality, f_quality = _physics(default).model.vis.quality, _physics(flat).model.vis.quality
+    assert (d_quality.offsamples, f_quality.offsamples, f_quality.shadowsize) == (4, 0, 0)
+    d_obs, _ = default.reset(seed=seed)
+    f_obs, _ = flat.reset(seed=seed)
+    for action in actions:
+        d_img, f_img = d_obs["pixels"]["top"], f_obs["pixels"]["top"]
+        assert not np.array_equal(d_img, f_img)  # the settings reach the renderer
+        assert np.abs(d_img.astype(int) - f_img).mean() < 6.0  # the same scene (a wrong view differs by > 20)
+        np.testing.assert_allclose(  # the cube where it was, under either renderer
+            np.argwhere(_red_mask(f_img)).mean(axis=0), np.argwhere(_red_mask(d_img)).mean(axis=0), atol=1.0
+        )
+        d_obs, *d_rest = default.step(action)
+        f_obs, *f_rest = flat.step(action)
+        np.testing.assert_array_equal(_physics(flat).get_state(), _physics(default).get_state())
+        assert f_rest == d_rest
+    for env in (default, flat):
+        env.close()
+    with pytest.raises(ValueError, match="multisamples"):
+        make_aloha_env(multisamples=-1)
+
+
+def test_flat_render_reaches_recorder_and_eval_env(tmp_path):
+    """`record(render=...)` renders what `--env.shadow_size/--env.multisamples` render, and a resume keeps it."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.envs.factory import make_env
+
+    import lerobot_class.envs.configs  # noqa: F401  (registers the env types)
+    from lerobot_class.demos.record import SIDECAR, record
+
+    flat = {"shadow_size": 0, "multisamples": 0}
+    root, repo_id = tmp_path / "aloha_flat", "local/aloha_flat"
+    kw = dict(root=root, repo_id=repo_id, driver="random", max_steps=2, progress=False, image_size=SMALL,
+              video=False)  # fmt: skip
+    record("aloha_transfer_cube", num_episodes=1, render=flat, **kw)
+    assert json.loads((root / SIDECAR).read_text())["render"] == flat
+    with pytest.raises(FileExistsError, match="render"):
+        record("aloha_transfer_cube", num_episodes=2, **kw)  # the default renderer would mix two looks
+    recorded = LeRobotDataset(repo_id, root=root)[0]["observation.images.top"]  # (3, H, W) in [0, 1]
+    recorded = (recorded.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+    size = dict(observation_height=SMALL[0], observation_width=SMALL[1])
+    cfg = EnvConfig.get_choice_class("aloha_fast")(**size, **flat)
+    vec = next(iter(next(iter(make_env(cfg, n_envs=1).values())).values()))
+    eval_frame = vec.reset(seed=[0])[0]["pixels"]["top"][0]  # the recorder's first seed is 0 too
+    vec.close()
+    np.testing.assert_array_equal(eval_frame, recorded)
+    stock = make_aloha_env(observation_height=SMALL[0], observation_width=SMALL[1])
+    assert not np.array_equal(stock.reset(seed=0)[0]["pixels"]["top"], recorded)
+    stock.close()
+    with pytest.raises(ValueError, match="takes no render setting"):
+        record("pusht", root=tmp_path / "p", repo_id="local/p", num_episodes=1, render={"shadow_size": 0})
 
 
 @pytest.mark.slow
@@ -226,7 +288,7 @@ def test_aloha_render_benchmark_quick(tmp_path):
                           text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     text = out.read_text()
-    assert "| top 120x160 |" in text and "| stock (3 cameras) | " in text
+    assert "| top 120x160 |" in text and "| stock (3 cameras) | " in text and "| top 120x160, flat |" in text
     assert "all physics states identical to stock" in text
 
 

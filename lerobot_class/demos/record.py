@@ -62,6 +62,8 @@ class TaskSpec:
     other_drivers: dict[str, Callable[[], Driver]] = field(default_factory=dict)
     # The video feature the env can render at any (height, width), with `make_env(variant, image_size=)`.
     sized_image: str | None = None
+    # Render-only keyword arguments `make_env` takes (Aloha: shadow_size, multisamples), for `with_render`.
+    render_options: tuple[str, ...] = ()
 
     @property
     def image_size(self) -> tuple[int, int] | None:
@@ -89,6 +91,16 @@ class TaskSpec:
         shape = (height, width, feature["shape"][2])
         features = {**self.features, self.sized_image: {**feature, "shape": shape}}
         return replace(self, features=features, make_env=partial(self.make_env, image_size=(height, width)))
+
+    def with_render(self, render: dict[str, int] | None) -> TaskSpec:
+        """This task rendered with `render` (e.g. {"shadow_size": 0, "multisamples": 0}); None or {}: as is."""
+        if not render:
+            return self
+        unknown = sorted(set(render) - set(self.render_options))
+        if unknown:
+            valid = list(self.render_options) or "none"
+            raise ValueError(f"Task {self.name!r} takes no render setting {unknown}; it takes: {valid}.")
+        return replace(self, make_env=partial(self.make_env, **render))
 
 
 class Driver:
@@ -254,12 +266,12 @@ class AlohaExpertDriver(Driver):
         return np.asarray(action, dtype=np.float32)
 
 
-def _make_aloha(variant: str | None, image_size: tuple[int, int] = (480, 640)) -> gym.Env:
+def _make_aloha(variant: str | None, image_size: tuple[int, int] = (480, 640), **render: int) -> gym.Env:
     from ..envs.aloha_fast import make_aloha_env
 
     height, width = image_size  # rendered directly at this size; physics identical to the stock env
     env = make_aloha_env(
-        "AlohaTransferCube-v0", cameras=("top",), observation_height=height, observation_width=width
+        "AlohaTransferCube-v0", cameras=("top",), observation_height=height, observation_width=width, **render
     )
     return _wrap_variant(env, "aloha_transfer_cube", variant)
 
@@ -296,6 +308,7 @@ ALOHA_TRANSFER_CUBE = TaskSpec(
     to_frame=_aloha_frame,
     expert=AlohaExpertDriver,
     sized_image="observation.images.top",
+    render_options=("shadow_size", "multisamples"),
 )
 
 
@@ -390,9 +403,10 @@ class RecordState:
     seeds: list[int] = field(default_factory=list)
     image_size: list[int] | None = None  # [height, width] of a sized camera; None for fixed-size tasks
     video: bool = True  # cameras as AV1 video (False: PNG images in the parquet files)
+    render: dict[str, int] = field(default_factory=dict)  # render-only env settings (evaluate with the same)
 
     def same_recording(self, other: RecordState) -> bool:
-        keys = ("task", "variant", "driver", "seed", "max_steps", "image_size", "video")
+        keys = ("task", "variant", "driver", "seed", "max_steps", "image_size", "video", "render")
         return all(getattr(self, k) == getattr(other, k) for k in keys)
 
 
@@ -430,6 +444,7 @@ def record(
     progress: bool = True,
     image_size: tuple[int, int] | None = None,
     video: bool = True,
+    render: dict[str, int] | None = None,
 ) -> RecordReport:
     """Record (or resume recording) `num_episodes` successful episodes of `task` into `root`.
 
@@ -437,6 +452,8 @@ def record(
 
     `image_size` (height, width) renders the task's camera directly at that size (Aloha: e.g. (120, 160)
     for CPU experiments, same physics); None keeps the task's default. A resume must use the same size.
+    `render` sets render-only env options (Aloha: {"shadow_size": 0, "multisamples": 0} renders ~4x faster
+    on a CPU, a flatter image); evaluate with the same (`--env.shadow_size=0 --env.multisamples=0`).
 
     Each episode is durable before it is counted, so the same call after a crash or a kill resumes: it keeps
     every finished episode, drops the torn remains of the one in flight and records it again (same seed).
@@ -447,7 +464,8 @@ def record(
     # picks a display backend and fails with an opaque "gladLoadGL error" on a machine without a display.
     os.environ.setdefault("MUJOCO_GL", "egl")
     default_spec = get_task(task, variant)
-    spec = default_spec.with_image_size(image_size)
+    render = {k: int(v) for k, v in (render or {}).items() if v is not None}
+    spec = default_spec.with_image_size(image_size).with_render(render)
     if not video:
         spec = spec.with_frames_as_images()
     if driver not in DRIVERS and driver not in spec.other_drivers:
@@ -456,6 +474,7 @@ def record(
     wanted = RecordState(task, variant, driver, seed, max_steps or spec.max_steps, next_seed=seed)
     wanted.image_size = None if spec.image_size is None else list(spec.image_size)
     wanted.video = video
+    wanted.render = render
     clean_abandoned(root)  # the half-built root of a run killed while starting
     state = _read_state(root)
     if state is not None and state.image_size is None and default_spec.image_size is not None:

@@ -10,7 +10,9 @@ They also render directly at ``observation_height x observation_width`` (LeRobot
 gym_aloha always renders 480x640). Rendering is render-only state: the physics of a reduced-size env is
 bit-identical to the stock env. With software rendering most of a frame's cost is the 4096x4096 shadow
 map, not the pixels, so by default the shadow map shrinks with the image (same shadow texels per pixel,
-``scaled_shadow_size``): at 480x640 it stays 4096 and the pixels equal the stock env's.
+``scaled_shadow_size``): at 480x640 it stays 4096 and the pixels equal the stock env's. For CPU
+experiments ``shadow_size=0`` and ``multisamples=0`` (no shadows, no anti-aliasing) render ~4x faster
+again, a flatter image with hard edges; recorder and eval env must then use the same settings.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ _STOCK_MAX_EPISODE_STEPS = 300
 #: gym_aloha's image size (height, width) and the shadow map size of its scene XML.
 STOCK_IMAGE_SIZE: tuple[int, int] = (480, 640)
 STOCK_SHADOW_SIZE = 4096
+#: Multisample anti-aliasing samples of gym_aloha's offscreen buffer (MuJoCo's default ``offsamples``).
+STOCK_MULTISAMPLES = 4
 _MIN_SHADOW_SIZE = 256
 
 
@@ -120,6 +124,8 @@ class FastAlohaEnv(AlohaEnv):
     set to, so the two agree only at the default size. ``shadow_size`` (None: ``scaled_shadow_size``)
     sets the scene's shadow map, a render-only setting; pass 4096 for the stock map at any size, or 0 for
     no shadows (~2x faster again on software rendering, but a visibly different, flatter image).
+    ``multisamples`` (None: the stock 4) sets the offscreen buffer's anti-aliasing samples; 0 renders
+    hard edges, ~1.6x faster on software rendering (with ``shadow_size=0``: ~4x at 120x160).
     ``render()`` (LeRobot's eval videos) defaults to the observation size, not gym_aloha's 480x640, and then
     returns the ``top`` frame the last step already rendered instead of rendering again (a second 480x640
     render per step made lerobot-eval ~3x slower on software rendering); pass ``visualization_height`` /
@@ -131,6 +137,7 @@ class FastAlohaEnv(AlohaEnv):
         task: str,
         cameras: tuple[str, ...] | list[str] = ("top",),
         shadow_size: int | None = None,
+        multisamples: int | None = None,
         **kwargs: Any,
     ) -> None:
         cameras = tuple(cameras)
@@ -149,16 +156,19 @@ class FastAlohaEnv(AlohaEnv):
         for name, value in (("observation_height", height), ("observation_width", width)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
                 raise ValueError(f"{name} must be a positive int (pixels), got {value!r}")
-        if shadow_size is not None and (
-            isinstance(shadow_size, bool) or not isinstance(shadow_size, numbers.Integral) or shadow_size < 0
+        for name, value, hint in (
+            ("shadow_size", shadow_size, "0: no shadows; None: scaled with the image"),
+            ("multisamples", multisamples, "0: no anti-aliasing; None: the stock 4"),
         ):
-            raise ValueError(
-                f"shadow_size must be an int >= 0 (0: no shadows) or None (scaled), got {shadow_size!r}"
-            )
+            if value is not None and (
+                isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0
+            ):
+                raise ValueError(f"{name} must be an int >= 0 or None ({hint}), got {value!r}")
         # AlohaEnv.__init__ builds the task via _make_env_task, which needs these attributes.
         self.cameras = cameras
         self._image_size = (int(height), int(width))
         self.shadow_size = scaled_shadow_size(*self._image_size) if shadow_size is None else int(shadow_size)
+        self.multisamples = STOCK_MULTISAMPLES if multisamples is None else int(multisamples)
         kwargs.setdefault("visualization_height", int(height))
         kwargs.setdefault("visualization_width", int(width))
         self._last_top: np.ndarray | None = None
@@ -213,6 +223,7 @@ class FastAlohaEnv(AlohaEnv):
             visual.global_.offheight = max(visual.global_.offheight, need_h)
             visual.global_.offwidth = max(visual.global_.offwidth, need_w)
         visual.quality.shadowsize = self.shadow_size
+        visual.quality.offsamples = self.multisamples
 
     @property
     def task_description(self) -> str:
@@ -262,7 +273,8 @@ def make_aloha_env(
     """Like ``gymnasium.make("gym_aloha/" + task, obs_type=obs_type, **kwargs)`` but renders only ``cameras``.
 
     ``kwargs`` go to ``gymnasium.make`` (e.g. ``max_episode_steps=400`` as LeRobot uses, ``render_mode``,
-    ``observation_height=120, observation_width=160`` for a reduced-size image, ``shadow_size``).
+    ``observation_height=120, observation_width=160`` for a reduced-size image, ``shadow_size``,
+    ``multisamples``).
     """
     task = task.removeprefix("gym_aloha/")
     if task not in FAST_ENV_IDS:

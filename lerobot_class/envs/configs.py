@@ -5,11 +5,12 @@
 | `pusht_rand_color` | Push-T, per-episode random colours (paper Rand-Color), 96x96            |
 | `aloha_fast`       | Aloha (`--env.task`), stock physics and pixels, renders only `top`      |
 | `aloha_dyn_cam`    | Aloha transfer cube, top view rotating per step (paper Dyn-Cam)         |
-
-Both Aloha types render `top` directly at `--env.observation_height` x `--env.observation_width`
-(default 480x640, e.g. 120x160 for CPU runs) and their policy features follow that size.
 | `fetch_push`       | gymnasium-robotics FetchPush, 96x96 image (the `robotics` extra)        |
 | `fetch_push_dyn_cam` | FetchPush, camera moving on a sphere around the table (Dyn-Cam)       |
+
+Both Aloha types render `top` directly at `--env.observation_height` x `--env.observation_width`
+(default 480x640, e.g. 120x160 for CPU runs) and their policy features follow that size;
+`--env.shadow_size=0 --env.multisamples=0` drop shadows and anti-aliasing (~4x faster on a CPU).
 """
 
 from __future__ import annotations
@@ -61,15 +62,25 @@ class PushtRandColorEnv(_ProjectEnv, PushtEnv):
         return {"PushT-v0": PUSHT_RAND_COLOR_ID}
 
 
+@dataclass
 class _SizedAloha:
-    """Passes LeRobot's `observation_height/width` to the env (stock `aloha` leaves them out of gym_kwargs)."""
+    """Passes LeRobot's `observation_height/width` to the env (stock `aloha` leaves them out of gym_kwargs),
+    and the render-only settings a dataset was recorded with (`record --shadow_size/--multisamples`).
+    """
+
+    # Shadow map size (None: scaled with the image; 0: no shadows) and anti-aliasing samples (None: the
+    # stock 4; 0: none). Both 0 render ~4x faster on a CPU, as a flatter image: use what the data used.
+    shadow_size: int | None = None
+    multisamples: int | None = None
 
     @property
     def gym_kwargs(self) -> dict:
+        render = {"shadow_size": self.shadow_size, "multisamples": self.multisamples}
         return {
             **super().gym_kwargs,  # type: ignore[misc]
             "observation_height": self.observation_height,  # type: ignore[attr-defined]
             "observation_width": self.observation_width,  # type: ignore[attr-defined]
+            **{k: v for k, v in render.items() if v is not None},
         }
 
 
