@@ -9,6 +9,8 @@ load on a shared machine hits every row alike. Rows:
 - top HxW: the top-only env rendering directly at HxW (shadow map scaled with the image);
 - top HxW, 4096 shadow: the same with the stock shadow map, to show what the scaled map buys;
 - top HxW, no shadows: ``shadow_size=0`` (opt-in: a flatter image than the stock one);
+- top HxW, no anti-aliasing: ``multisamples=0`` (opt-in: harder edges);
+- top HxW, flat: both (``--flat-render`` of ``benchmarks/success.py``);
 - no camera: ``obs_type="agent_pos"``, physics only.
 
 Checked on every step: the full physics state (qpos, qvel, act) of every env equals the stock env's, the
@@ -68,6 +70,8 @@ def build_envs(sizes: list[tuple[int, int]]) -> dict[str, tuple[gymnasium.Env, t
                 (h, w),
             )
         envs[f"top {h}x{w}, no shadows"] = (make_aloha_env(shadow_size=0, **sized), (h, w))
+        envs[f"top {h}x{w}, no anti-aliasing"] = (make_aloha_env(multisamples=0, **sized), (h, w))
+        envs[f"top {h}x{w}, flat"] = (make_aloha_env(shadow_size=0, multisamples=0, **sized), (h, w))
     envs["no camera"] = (make_aloha_env(obs_type="agent_pos", **kw), None)
     return envs
 
