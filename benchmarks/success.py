@@ -13,9 +13,9 @@ the real `lerobot-eval`, and report the maximum and the final success rate (mean
 
 Scales: `cpu-small` (a real number in under 30 minutes on 2 CPU cores: low-resolution Push-T, few
 steps, 10 evaluation episodes), `cpu` (<= 90 minutes per task on 2 CPU cores: Aloha transfer-cube from 50
-demonstrations rendered at 120x160, with a 3-stage trunk and tau_nn 0.0025 (the lowest held-out retrieval
-error), Push-T from 206; 50 evaluation episodes for the final checkpoint,
-Diffusion Policy trained for the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
+demonstrations rendered flat (no shadows, no anti-aliasing) at 120x160, 3000 steps of a 2-stage trunk and
+tau_nn 0.0025 (the lowest held-out retrieval error; `--render=stock` for the stock look), Push-T from 206;
+50 evaluation episodes for the final checkpoint, Diffusion Policy trained for the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
 GPU: 50 evaluation episodes, 3 seeds, all tasks). `--tiny` is a smoke configuration for tests. Writes
 `results.csv`, `results.md` and `success_vs_step.png` into `--out-dir`.
 """
@@ -60,6 +60,8 @@ class Scale:
     driver: str = "expert"  # "random" only for the smoke configuration
     record_image: dict[str, tuple[int, int]] = field(default_factory=dict)  # render size per task family
     video: bool = True  # False: PNG frames (a CPU training step decodes them in ms)
+    # Render-only env settings per family, for recording and evaluation alike (Aloha: shadow_size, multisamples).
+    render: dict[str, dict[str, int]] = field(default_factory=dict)
     knn_args: dict[str, tuple[str, ...]] = field(default_factory=dict)  # extra class_knn flags per family
     # k_nn per family for the kNN methods and the oracle alike (default 64, the paper's). Push-T's smooth expert
     # is multimodal at a state: averaging 64 neighbours stalls the agent (0 %), the nearest one does not.
@@ -71,6 +73,12 @@ class Scale:
     curve_eval_episodes: int | None = None
     # DP trains for the wall-clock seconds class_knn took (its steps from a short timing run).
     dp_equal_time: bool = False
+    # Scale fields that differ for one task family (e.g. {"aloha": {"steps": 3000}}): see `for_family`.
+    family_overrides: dict[str, dict] = field(default_factory=dict)
+
+    def for_family(self, family: str) -> Scale:
+        """This scale as it applies to one task family's runs."""
+        return replace(self, **self.family_overrides.get(family, {}))
 
     def image_for(self, family: str) -> list[int] | None:
         return self.image.get(family) if isinstance(self.image, dict) else self.image
@@ -99,6 +107,10 @@ ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "ora
 # Push-T recording driver -> the imitability benchmark's expert of the same demonstrations.
 ORACLE_EXPERT = {"expert": "smooth", "smooth": "smooth", "planner": "planner", "feedback": "feedback"}
 
+# Aloha without shadows or anti-aliasing: ~4x the steps/s of software rendering (benchmarks/aloha_render.py).
+FLAT_RENDER = {"shadow_size": 0, "multisamples": 0}
+RENDERS = {"stock": {}, "flat": FLAT_RENDER}
+
 SCALES = {
     "cpu-small": Scale(
         tasks=("pusht",), methods=("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp"), seeds=(0,),
@@ -109,9 +121,10 @@ SCALES = {
         tasks=("aloha", "pusht"), methods=("class_knn", "knn_random", "oracle", "dp"), seeds=(0,),
         episodes={"aloha": 50, "pusht": 206}, steps=2000, dp_steps=0, evals=2, eval_episodes=50, batch_size=64,
         image={"aloha": [72, 96], "pusht": [64, 64]}, keypoints=32, dp_down_dims=[64, 128, 256],
-        dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False,
-        knn_args={"aloha": ("--policy.use_state_in_keys=false", "--policy.resnet_stages=3")}, k_nn={"pusht": 1},
+        dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False, render={"aloha": FLAT_RENDER},
+        knn_args={"aloha": ("--policy.use_state_in_keys=false", "--policy.resnet_stages=2")}, k_nn={"pusht": 1},
         tau_nn={"aloha": 0.0025}, curve_eval_episodes=10, dp_equal_time=True,
+        family_overrides={"aloha": {"steps": 3000, "evals": 1}},
     ),
     "gpu-full": Scale(
         tasks=tuple(TASKS), methods=ALL_METHODS, seeds=(0, 1, 2),
@@ -146,18 +159,24 @@ def imagenet_available() -> bool:
         return False
 
 
+def _family(task: str) -> str:
+    """The task a variant belongs to (aloha_dyn_cam -> aloha): the key of the per-family settings."""
+    return task.split("_dyn")[0].split("_rand")[0]
+
+
 def dataset_for(task: str, scale: Scale, out: Path, mirror: bool = False) -> tuple[str, Path]:
     """The task's recorded dataset (resumed if present); with `mirror` (Push-T), that doubled by its twins."""
     from lerobot_class.demos.record import record
 
     rec_task, variant, _ = TASKS[task]
-    family = task.split("_dyn")[0].split("_rand")[0]
+    family = _family(task)
     n = scale.episodes.get(family, scale.episodes.get(task, 20))
     root = out / "datasets" / task
     repo_id = f"local/bench_{task}"
     record(rec_task, root=root, repo_id=repo_id, num_episodes=n, seed=RECORD_SEED, variant=variant,
            max_steps=scale.max_episode_steps.get(family), driver=scale.driver, progress=False,
-           image_size=scale.record_image.get(family), video=scale.video)  # fmt: skip
+           image_size=scale.record_image.get(family), video=scale.video,
+           render=scale.render.get(family))  # fmt: skip
     if not mirror:
         return repo_id, root
     from lerobot_class.demos.pusht_mirror import mirror_dataset
@@ -176,7 +195,7 @@ def oracle(task: str, scale: Scale, seed: int, mirror: bool = False) -> tuple[fl
     sys.path.insert(0, str(Path(__file__).parent))
     import imitability
 
-    family = task.split("_dyn")[0].split("_rand")[0]
+    family = _family(task)
     name = TASKS[task][0]
     state_task = imitability.make_task(name, ORACLE_EXPERT.get(scale.driver) if name == "pusht" else None)
     demos = imitability.record_demos(state_task, scale.episodes[family], dart=0.0, seed=RECORD_SEED)
@@ -217,7 +236,7 @@ EVAL_SEED = 1_000  # evaluation episodes use seeds EVAL_SEED + seed, + 1, ...
 
 def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, root: Path, run_dir: Path,
                encoder: Path | None, weights: str) -> list[str]:  # fmt: skip
-    family = task.split("_dyn")[0].split("_rand")[0]
+    family = _family(task)
     hetero = task != family
     steps = scale.dp_steps if method in ("dp", "class_dp") else scale.steps
     if method in ("knn_random", "knn_imagenet"):
@@ -268,19 +287,22 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
     return [str(BIN / "lerobot-train"), *args, *common]
 
 
+def env_flags(task: str, scale: Scale) -> list[str]:
+    """lerobot-eval's `--env.*` flags for `task`: its env type, and the size and render it was recorded with."""
+    family = _family(task)
+    flags = list(TASKS[task][2])
+    if family in scale.max_episode_steps:
+        flags.append(f"--env.episode_length={scale.max_episode_steps[family]}")
+    if size := scale.record_image.get(family):
+        flags += [f"--env.observation_height={size[0]}", f"--env.observation_width={size[1]}"]
+    return flags + [f"--env.{k}={v}" for k, v in scale.render.get(family, {}).items()]
+
+
 def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Path,
              episodes: int | None = None) -> tuple[float, float]:  # fmt: skip
     """(success %, mean over episodes of the episode's max reward: Push-T's best goal coverage)."""
-    family = task.split("_dyn")[0].split("_rand")[0]
-    extra = (
-        [f"--env.episode_length={scale.max_episode_steps[family]}"]
-        if family in scale.max_episode_steps
-        else []
-    )
-    if size := scale.record_image.get(family):  # render at the size the demonstrations were recorded at
-        extra += [f"--env.observation_height={size[0]}", f"--env.observation_width={size[1]}"]
     run([
-        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *TASKS[task][2], *extra,
+        str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", *env_flags(task, scale),
         f"--eval.n_episodes={episodes or scale.eval_episodes}", "--eval.batch_size=1",
         f"--policy.device={scale.device}", f"--seed={EVAL_SEED + seed}", f"--output_dir={out}",
     ], log)  # fmt: skip
@@ -288,10 +310,7 @@ def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Pat
     return float(overall["pc_success"]), float(overall["avg_max_reward"])
 
 
-def main(argv: list[str] | None = None) -> int:
-    # Headless MuJoCo for the in-process recording (Aloha, Fetch) and the lerobot-train / lerobot-eval runs it
-    # starts, as the lerobot-class CLI does: without a backend, recording fails with "gladLoadGL error".
-    os.environ.setdefault("MUJOCO_GL", "egl")
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scale", choices=sorted(SCALES), default="cpu-small")
     parser.add_argument("--tiny", action="store_true", help="smoke configuration (same as --scale tiny)")
@@ -309,8 +328,17 @@ def main(argv: list[str] | None = None) -> int:
                         help="Push-T: every method learns from the demonstrations and their mirror twins")  # fmt: skip
     parser.add_argument("--dp-seconds", type=float, default=None,
                         help="DP's wall-clock training budget (default: the time class_knn took in this run)")  # fmt: skip
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    parser.add_argument("--render", choices=sorted(RENDERS), default=None,
+                        help="Aloha's renderer, recorded and evaluated alike: flat (no shadows, no anti-aliasing: "
+                             "~4x the steps/s of software rendering) or stock (default: the scale's)")  # fmt: skip
+    parser.add_argument("--knn-flag", action="append", default=[],
+                        help="an extra lerobot-train flag for class_knn and knn_random, after the scale's "
+                             "(e.g. --knn-flag=--policy.resnet_stages=2); repeatable")  # fmt: skip
+    return parser
+
+
+def scale_from_args(args: argparse.Namespace) -> Scale:
+    """The chosen scale with the command line's overrides applied."""
     scale = SCALES["tiny" if args.tiny else args.scale]
     scale = replace(scale, **{k: tuple(v) for k, v in (("tasks", args.tasks), ("methods", args.methods),
                                                          ("seeds", args.seeds)) if v})  # fmt: skip
@@ -320,7 +348,27 @@ def main(argv: list[str] | None = None) -> int:
         "evals": args.evals,
         "eval_episodes": args.eval_episodes,
     }
-    scale = replace(scale, **{k: v for k, v in overrides.items() if v is not None})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    family_overrides = {
+        f: {k: v for k, v in o.items() if k not in given} for f, o in scale.family_overrides.items()
+    }
+    scale = replace(scale, **given, family_overrides=family_overrides)  # the command line beats the scale
+    if args.render is not None:
+        scale = replace(scale, render={**scale.render, "aloha": RENDERS[args.render]})
+    if args.knn_flag:
+        families = {_family(t) for t in scale.tasks}
+        knn_args = {f: (*scale.knn_args.get(f, ()), *args.knn_flag) for f in families}
+        scale = replace(scale, knn_args={**scale.knn_args, **knn_args})
+    return scale
+
+
+def main(argv: list[str] | None = None) -> int:
+    # Headless MuJoCo for the in-process recording (Aloha, Fetch) and the lerobot-train / lerobot-eval runs it
+    # starts, as the lerobot-class CLI does: without a backend, recording fails with "gladLoadGL error".
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    scale = scale_from_args(args)
     out = args.out_dir
     out.mkdir(parents=True, exist_ok=True)
     log = out / "commands.log"
@@ -328,7 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     rows: list[dict] = []
     task_minutes: dict[str, float] = {}
-    for task in scale.tasks:
+    base_scale = scale
+    for task in base_scale.tasks:
+        scale = base_scale.for_family(_family(task))
         t_task = time.time()
         repo_id, root = dataset_for(task, scale, out, args.mirror)
         for seed in scale.seeds:
@@ -382,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
                 write_outputs(rows, scale, out, time.time() - t0)  # a cut run keeps what it measured
         task_minutes[task] = (time.time() - t_task) / 60
         logger.info("%s took %.1f min", task, task_minutes[task])
-    write_outputs(rows, scale, out, time.time() - t0, task_minutes)
+    write_outputs(rows, base_scale, out, time.time() - t0, task_minutes)
     print((out / "results.md").read_text())
     return 0
 

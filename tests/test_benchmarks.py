@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
+import importlib.util
 import json
 import subprocess
 import sys
@@ -11,6 +13,63 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass
+class _Policy:
+    resnet_stages: int = 4
+
+
+@dataclasses.dataclass
+class _Train:  # a nested config parsed as lerobot-train's is (draccus)
+    policy: _Policy = dataclasses.field(default_factory=_Policy)
+
+
+def _success_module():
+    spec = importlib.util.spec_from_file_location("success", ROOT / "benchmarks" / "success.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["success"] = module  # its dataclasses resolve their module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_success_flags_reach_recording_training_and_eval():
+    """The scale's Aloha render reaches the recorder and lerobot-eval alike (`--render` picks another); a family's
+    overrides apply to that family only and yield to the command line; a `--knn-flag` comes after the scale's
+    own flag, and LeRobot's parser (draccus) keeps the last of two, so it overrides the scale's."""
+    import draccus
+
+    success = _success_module()
+
+    def scale_of(*argv: str):
+        scale = success.scale_from_args(
+            success.build_parser().parse_args(["--scale=cpu", "--tasks", "aloha", *argv])
+        )
+        return scale.for_family("aloha")
+
+    flat = scale_of()  # the cpu scale renders Aloha flat, for 3000 steps
+    assert flat.render["aloha"] == {"shadow_size": 0, "multisamples": 0}  # what dataset_for records with
+    assert (flat.steps, flat.evals, scale_of("--steps=10").steps, scale_of("--evals=3").evals) == (
+        3000,
+        1,
+        10,
+        3,
+    )
+    flags = success.env_flags("aloha", flat)
+    for flag in ("--env.type=aloha_fast", "--env.observation_height=120", "--env.shadow_size=0",
+                 "--env.multisamples=0"):  # fmt: skip
+        assert flag in flags
+    stock = scale_of("--render=stock")
+    assert not any("shadow" in f or "multisamples" in f for f in success.env_flags("aloha", stock))
+    pusht = success.scale_from_args(success.build_parser().parse_args(["--scale=cpu"])).for_family("pusht")
+    assert (pusht.steps, pusht.evals) == (2000, 2)  # other families keep the scale's
+    scale = scale_of("--knn-flag=--policy.resnet_stages=3")
+    for method in ("class_knn", "knn_random"):
+        train = success.train_args(method, "aloha", scale, 0, "local/x", Path("x"), Path("run"), None, "null")
+        stages = [a for a in train if a.startswith("--policy.resnet_stages=")]
+        assert stages == ["--policy.resnet_stages=2", "--policy.resnet_stages=3"], method
+        assert f"--steps={3000 if method == 'class_knn' else 1}" in train
+    assert draccus.parse(config_class=_Train, args=stages).policy.resnet_stages == 3
 
 
 @pytest.mark.slow
