@@ -269,11 +269,15 @@ def test_flat_render_reaches_recorder_and_eval_env(tmp_path):
     eval_frame = vec.reset(seed=[0])[0]["pixels"]["top"][0]  # the recorder's first seed is 0 too
     vec.close()
     np.testing.assert_array_equal(eval_frame, recorded)
-    stock = make_aloha_env(observation_height=SMALL[0], observation_width=SMALL[1])
+    stock = make_aloha_env(**size)
     assert not np.array_equal(stock.reset(seed=0)[0]["pixels"]["top"], recorded)
     stock.close()
     with pytest.raises(ValueError, match="takes no render setting"):
         record("pusht", root=tmp_path / "p", repo_id="local/p", num_episodes=1, render={"shadow_size": 0})
+    bad_root = tmp_path / "bad"
+    with pytest.raises(ValueError, match="ints >= 0"):
+        record("aloha_transfer_cube", num_episodes=1, render={"multisamples": -1}, **{**kw, "root": bad_root})
+    assert not bad_root.exists()  # refused before the root was started
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import numbers
 import os
 import shutil
 import signal
@@ -100,6 +101,13 @@ class TaskSpec:
         if unknown:
             valid = list(self.render_options) or "none"
             raise ValueError(f"Task {self.name!r} takes no render setting {unknown}; it takes: {valid}.")
+        bad = {
+            k: v
+            for k, v in render.items()
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0
+        }
+        if bad:  # checked before the recording's root is started, which a failing env would leave behind
+            raise ValueError(f"Render settings must be ints >= 0 (0: off), got {bad}.")
         return replace(self, make_env=partial(self.make_env, **render))
 
 
@@ -464,8 +472,9 @@ def record(
     # picks a display backend and fails with an opaque "gladLoadGL error" on a machine without a display.
     os.environ.setdefault("MUJOCO_GL", "egl")
     default_spec = get_task(task, variant)
-    render = {k: int(v) for k, v in (render or {}).items() if v is not None}
+    render = {k: v for k, v in (render or {}).items() if v is not None}
     spec = default_spec.with_image_size(image_size).with_render(render)
+    render = {k: int(v) for k, v in render.items()}  # plain ints for the JSON sidecar
     if not video:
         spec = spec.with_frames_as_images()
     if driver not in DRIVERS and driver not in spec.other_drivers:
