@@ -10,7 +10,7 @@ load on a shared machine hits every row alike. Rows:
 - top HxW, 4096 shadow: the same with the stock shadow map, to show what the scaled map buys;
 - top HxW, no shadows: ``shadow_size=0`` (opt-in: a flatter image than the stock one);
 - top HxW, no anti-aliasing: ``multisamples=0`` (opt-in: harder edges);
-- top HxW, flat: both (``--flat-render`` of ``benchmarks/success.py``);
+- top HxW, flat: both (what `benchmarks/success.py --scale cpu` records and evaluates Aloha with);
 - no camera: ``obs_type="agent_pos"``, physics only.
 
 Checked on every step: the full physics state (qpos, qvel, act) of every env equals the stock env's, the
