@@ -275,9 +275,9 @@ def test_flat_render_reaches_recorder_and_eval_env(tmp_path):
     with pytest.raises(ValueError, match="takes no render setting"):
         record("pusht", root=tmp_path / "p", repo_id="local/p", num_episodes=1, render={"shadow_size": 0})
     bad_root = tmp_path / "bad"
-    with pytest.raises(ValueError, match="ints >= 0"):
+    with pytest.raises(ValueError, match="multisamples must be an int >= 0"):  # the env refuses it
         record("aloha_transfer_cube", num_episodes=1, render={"multisamples": -1}, **{**kw, "root": bad_root})
-    assert not bad_root.exists()  # refused before the root was started
+    assert not bad_root.exists()  # the env is built before the root is started
 
 
 @pytest.mark.slow

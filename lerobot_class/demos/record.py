@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import numbers
 import os
 import shutil
 import signal
@@ -101,13 +100,6 @@ class TaskSpec:
         if unknown:
             valid = list(self.render_options) or "none"
             raise ValueError(f"Task {self.name!r} takes no render setting {unknown}; it takes: {valid}.")
-        bad = {
-            k: v
-            for k, v in render.items()
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0
-        }
-        if bad:  # checked before the recording's root is started, which a failing env would leave behind
-            raise ValueError(f"Render settings must be ints >= 0 (0: off), got {bad}.")
         return replace(self, make_env=partial(self.make_env, **render))
 
 
@@ -474,39 +466,21 @@ def record(
     default_spec = get_task(task, variant)
     render = {k: v for k, v in (render or {}).items() if v is not None}
     spec = default_spec.with_image_size(image_size).with_render(render)
-    render = {k: int(v) for k, v in render.items()}  # plain ints for the JSON sidecar
     if not video:
         spec = spec.with_frames_as_images()
     if driver not in DRIVERS and driver not in spec.other_drivers:
         raise ValueError(f"Unknown driver {driver!r}; valid: {[*DRIVERS, *spec.other_drivers]}.")
+    env = spec.make_env(variant)  # first: an env that refuses its settings leaves no root behind
     root = Path(root)
     wanted = RecordState(task, variant, driver, seed, max_steps or spec.max_steps, next_seed=seed)
     wanted.image_size = None if spec.image_size is None else list(spec.image_size)
     wanted.video = video
-    wanted.render = render
-    clean_abandoned(root)  # the half-built root of a run killed while starting
-    state = _read_state(root)
-    if state is not None and state.image_size is None and default_spec.image_size is not None:
-        state.image_size = list(default_spec.image_size)  # a sidecar from before sizes: the default size
-    if state is not None and not state.same_recording(wanted):
-        raise FileExistsError(
-            f"{root} holds a different recording ({asdict(state)}); refusing to mix it with {asdict(wanted)}. "
-            "Choose another --dataset.root."
-        )
-    if state is None and root.exists() and any(root.iterdir()):
-        raise FileExistsError(f"{root} exists and is not a recording of this tool; refusing to overwrite it.")
-
-    if state is None:
-        state = wanted
-        _start_root(root, repo_id, spec, state)
-    elif recover_recording(root, state) == 0:
-        logger.info("%s holds no durable episode yet: starting it again at seed %d", root, state.next_seed)
-        _start_root(root, repo_id, spec, state)
-    else:
-        logger.info("Resuming %s: %d episodes recorded, next seed %d", root, state.recorded, state.next_seed)
-        _snapshot_committed(root)
-
-    env = spec.make_env(variant)
+    wanted.render = {k: int(v) for k, v in render.items()}  # plain ints (the env took them) for the sidecar
+    try:
+        state = _open_root(root, repo_id, spec, wanted, default_spec.image_size)
+    except BaseException:
+        env.close()
+        raise
     drivers = {"expert": spec.expert, "random": RandomWalkDriver, **spec.other_drivers}
     episode_driver = drivers[driver]()
     bar = tqdm(total=num_episodes, initial=state.recorded, desc=f"Recording {task}", disable=not progress)
@@ -551,6 +525,33 @@ def record(
     if push_to_hub:
         LeRobotDataset(repo_id, root=root).push_to_hub(**card_kwargs)  # our card, not LeRobot's default
     return report
+
+
+def _open_root(
+    root: Path, repo_id: str, spec: TaskSpec, wanted: RecordState, default_size: tuple[int, int] | None
+) -> RecordState:
+    """The recording state of `root`: a new root started for `wanted`, or the same recording resumed."""
+    clean_abandoned(root)  # the half-built root of a run killed while starting
+    state = _read_state(root)
+    if state is not None and state.image_size is None and default_size is not None:
+        state.image_size = list(default_size)  # a sidecar from before sizes: the default size
+    if state is not None and not state.same_recording(wanted):
+        raise FileExistsError(
+            f"{root} holds a different recording ({asdict(state)}); refusing to mix it with {asdict(wanted)}. "
+            "Choose another --dataset.root."
+        )
+    if state is None and root.exists() and any(root.iterdir()):
+        raise FileExistsError(f"{root} exists and is not a recording of this tool; refusing to overwrite it.")
+    if state is None:
+        _start_root(root, repo_id, spec, wanted)
+        return wanted
+    if recover_recording(root, state) == 0:
+        logger.info("%s holds no durable episode yet: starting it again at seed %d", root, state.next_seed)
+        _start_root(root, repo_id, spec, state)
+    else:
+        logger.info("Resuming %s: %d episodes recorded, next seed %d", root, state.recorded, state.next_seed)
+        _snapshot_committed(root)
+    return state
 
 
 def max_failures(num_episodes: int) -> int:
