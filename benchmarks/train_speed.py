@@ -58,7 +58,7 @@ class Setting:
     device: str = "cpu"  # --device cuda: the same steps on the GPU (the CPU runs are unchanged)
 
 
-FULL = Setting(96, 64, 12, 250, 128, 2, 8, 150, (0, 1), 512)
+FULL = Setting(96, 64, 12, 250, 128, 2, 16, 150, (0, 1), 512)
 # Quick: a ResNet-18 needs >= ~36 px crops for a 2x2 feature map (1x1 makes every keypoint the same).
 QUICK = Setting(48, 40, 2, 40, 16, 1, 2, 3, (0,), 32, keypoints=8)
 
@@ -199,17 +199,18 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
 
 
 class StepParts:
-    """Wall time spent inside the step in the pair lookup, the loss forward and the EMA update."""
+    """Wall time spent inside a step in the pair lookup, the loss forward and the EMA update (`seconds`)."""
 
-    def __init__(self, policy) -> None:
+    def __init__(self, policies) -> None:
         import lerobot_class.policies.class_knn.modeling_class_knn as modeling
 
         self.seconds = 0.0
-        self.policy, self.modeling = policy, modeling
-        self._orig = (policy.batch_weights, modeling.soft_info_nce, policy.ema.update)
-        policy.batch_weights = self._timed(self._orig[0])
-        modeling.soft_info_nce = self._timed(self._orig[1])
-        policy.ema.update = self._timed(self._orig[2])
+        self.modeling, self._loss = modeling, modeling.soft_info_nce
+        self._patched = [(p, p.batch_weights, p.ema.update) for p in policies]
+        modeling.soft_info_nce = self._timed(self._loss)
+        for policy, weights, ema_update in self._patched:
+            policy.batch_weights = self._timed(weights)
+            policy.ema.update = self._timed(ema_update)
 
     def _timed(self, fn):
         def wrapper(*args, **kwargs):
@@ -222,9 +223,10 @@ class StepParts:
         return wrapper
 
     def restore(self) -> None:
-        self.policy.batch_weights = self._orig[0]
-        self.modeling.soft_info_nce = self._orig[1]
-        self.policy.ema.update = self._orig[2]
+        self.modeling.soft_info_nce = self._loss
+        for policy, weights, ema_update in self._patched:
+            policy.batch_weights = weights
+            policy.ema.update = ema_update
 
 
 def make_step(policy, optimizer, scheduler):
@@ -252,29 +254,46 @@ def synchronize(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_variant(meta, frames: Frames, setting: Setting, variant: str, resize: int | None) -> dict:
-    policy, optimizer, scheduler, pre = build(meta, setting, variant, resize, seed=0)
-    batches = Batches(frames, pre, setting.batch_size, seed=1)
-    prepared = [batches.next() for _ in range(setting.warmup + setting.steps)]
-    step = make_step(policy, optimizer, scheduler)
-    for b in prepared[: setting.warmup]:
-        step(b)
-    parts = StepParts(policy)
-    synchronize(setting.device)
-    t0, c0 = time.perf_counter(), time.process_time()
-    positives = []
-    for b in prepared[setting.warmup :]:
-        positives.append(step(b)["positives_per_anchor"])
-    synchronize(setting.device)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+def time_variants(
+    meta, frames: Frames, setting: Setting, runs: list[tuple[str, str, int | None]]
+) -> list[dict]:
+    """Per-step medians of every run (label, variant, resize), timed interleaved: one step of each in turn.
+
+    On a shared machine the speed drifts over minutes; timing the runs in turn, step by step, gives each the
+    same drift, so their ratios hold even when the absolute figures move.
+    """
+    built = []
+    for _, variant, resize in runs:
+        policy, optimizer, scheduler, pre = build(meta, setting, variant, resize, seed=0)
+        batches = Batches(frames, pre, setting.batch_size, seed=1)
+        prepared = [batches.next() for _ in range(setting.warmup + setting.steps)]
+        built.append((policy, make_step(policy, optimizer, scheduler), prepared))
+    for _, step, prepared in built:
+        for b in prepared[: setting.warmup]:
+            step(b)
+    parts = StepParts([policy for policy, _, _ in built])
+    walls, cpus, shares, positives = ([[] for _ in runs] for _ in range(4))
+    for i in range(setting.warmup, setting.warmup + setting.steps):
+        for j, (_, step, prepared) in enumerate(built):
+            parts.seconds = 0.0
+            synchronize(setting.device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = step(prepared[i])
+            synchronize(setting.device)
+            walls[j].append(time.perf_counter() - t0)
+            cpus[j].append(time.process_time() - c0)
+            shares[j].append(parts.seconds / walls[j][-1])
+            positives[j].append(out["positives_per_anchor"])
     parts.restore()
-    n = setting.steps * setting.batch_size
-    return {
-        "samples_s": n / wall,
-        "samples_cpu_s": n / cpu,
-        "share": parts.seconds / wall,
-        "positives": float(np.mean(positives)),
-    }
+    return [
+        {
+            "samples_s": setting.batch_size / float(np.median(walls[j])),
+            "samples_cpu_s": setting.batch_size / float(np.median(cpus[j])),
+            "share": float(np.median(shares[j])),
+            "positives": float(np.mean(positives[j])),
+        }
+        for j in range(len(runs))
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- quality
@@ -331,20 +350,23 @@ def run(setting: Setting, work: Path, threads: int) -> str:
     logger.info("dataset: %d frames in %.1f s", len(images), time.perf_counter() - t0)
     bf16_ok, why = bf16_autocast_support(setting.device)
     hw, preset = setting.image_hw, setting.preset_hw
-    rows = []
-    for label, resize in ((f"{hw}x{hw}", None), (f"{preset}x{preset} (preset)", preset)):
-        for variant in VARIANTS:
-            logger.info("timing %s %s", label, variant)
-            rows.append((label, variant, time_variant(meta, frames, setting, variant, resize)))
+    runs = [
+        (label, variant, resize)
+        for label, resize in ((f"{hw}x{hw}", None), (f"{preset}x{preset} (preset)", preset))
+        for variant in VARIANTS
+    ]
+    logger.info("timing %d runs interleaved, %d steps each", len(runs), setting.steps)
+    timed = time_variants(meta, frames, setting, runs)
+    rows = [(label, variant, r) for (label, variant, _), r in zip(runs, timed, strict=True)]
     base_full = rows[0][2]
     lines = [
         f"class_knn training step, batch {setting.batch_size}, {threads} threads, torch {torch.__version__}, "
         f"{platform.processor() or platform.machine()}{device_note(setting.device)}; "
         f"bf16 autocast: {'yes' if bf16_ok else 'no'} ({why}).",
-        f"{setting.steps} timed steps after {setting.warmup} warm-up; ratios against today's code (baseline) "
-        "timed in this run; on a shared machine the CPU-time columns (samples per CPU second, all threads) "
-        "are the robust ones. 'lookup+loss+EMA' = share of the step's wall time in the pair lookup, the loss "
-        "forward and the EMA update.",
+        f"{setting.steps} timed steps of each run after {setting.warmup} warm-up, interleaved (one step of "
+        "each run in turn) and reported as per-step medians; ratios against today's code (baseline) timed in "
+        "this run. 'lookup+loss+EMA' = share of the step's wall time in the pair lookup, the loss forward and "
+        "the EMA update.",
         "",
         f"| images | variant | samples/s | vs baseline, same size | vs baseline {hw}x{hw} | samples/CPU-s "
         f"| vs baseline {hw}x{hw} (CPU) | lookup+loss+EMA | positives/anchor |",

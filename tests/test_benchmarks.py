@@ -133,7 +133,7 @@ def test_success_benchmark_tiny(tmp_path):
                 "in convolution kernels",
             ],
         ),
-        ("train_speed.py", ["| bf16+crop+CL |", "vs baseline", "NN is a positive"]),
+        ("train_speed.py", ["| bf16+crop+CL |", "vs baseline", "interleaved", "NN is a positive"]),
     ],
 )
 def test_quick_benchmarks_write_their_table(script, expected, tmp_path):
