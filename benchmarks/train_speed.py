@@ -262,19 +262,20 @@ def time_variants(
     On a shared machine the speed drifts over minutes; timing the runs in turn, step by step, gives each the
     same drift, so their ratios hold even when the absolute figures move.
     """
-    built = []
+    built, prepared = [], None
     for _, variant, resize in runs:
         policy, optimizer, scheduler, pre = build(meta, setting, variant, resize, seed=0)
-        batches = Batches(frames, pre, setting.batch_size, seed=1)
-        prepared = [batches.next() for _ in range(setting.warmup + setting.steps)]
-        built.append((policy, make_step(policy, optimizer, scheduler), prepared))
-    for _, step, prepared in built:
+        if prepared is None:  # one set of batches for all runs: their preprocessors only normalise, alike
+            batches = Batches(frames, pre, setting.batch_size, seed=1)
+            prepared = [batches.next() for _ in range(setting.warmup + setting.steps)]
+        built.append((policy, make_step(policy, optimizer, scheduler)))
+    for _, step in built:
         for b in prepared[: setting.warmup]:
             step(b)
-    parts = StepParts([policy for policy, _, _ in built])
+    parts = StepParts([policy for policy, _ in built])
     walls, cpus, shares, positives = ([[] for _ in runs] for _ in range(4))
     for i in range(setting.warmup, setting.warmup + setting.steps):
-        for j, (_, step, prepared) in enumerate(built):
+        for j, (_, step) in enumerate(built):
             parts.seconds = 0.0
             synchronize(setting.device)
             t0, c0 = time.perf_counter(), time.process_time()
