@@ -1,5 +1,5 @@
 """Samples/s of class_knn's real training step: today's code vs the fast CPU path (batched crop,
-channels_last, bf16 autocast), at the dataset's resolution and at the CPU preset (`resize_shape` 64x64).
+channels_last, bf16 autocast, GEMM weight gradients on small maps), at the dataset's resolution and at the CPU preset (`resize_shape` 64x64).
 
 The step is lerobot-train's own `update_policy` (forward with the pair lookup and the soft InfoNCE loss,
 backward, gradient clipping, LARS step, `policy.update()` = EMA). "baseline" is today's code: fp32,
@@ -34,11 +34,12 @@ import torch.nn.functional as F  # noqa: N812
 
 logger = logging.getLogger("train_speed_benchmark")
 
-VARIANTS = {  # name -> (train_bf16, channels_last, batched crop)
-    "baseline": (False, False, False),
-    "fp32+crop+CL": (False, True, True),
-    "bf16+crop+CL": (True, True, True),
-    "bf16+crop (default)": (True, False, True),  # what ClassKnnConfig ships: channels_last off
+VARIANTS = {  # name -> (train_bf16, channels_last, batched crop, small-map GEMM weight gradients)
+    "baseline": (False, False, False, False),
+    "fp32+crop+CL": (False, True, True, False),
+    "bf16+crop+CL": (True, True, True, True),
+    "bf16+crop, oneDNN weight grads": (True, False, True, False),  # the default before SmallMapConv2d
+    "bf16+crop (default)": (True, False, True, True),  # what ClassKnnConfig ships: channels_last off
 }
 
 
@@ -171,8 +172,9 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
     from lerobot_class import ClassKnnConfig
     from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
     from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
+    from lerobot_class.small_map_conv import SmallMapConv2d
 
-    bf16, channels_last, batched = VARIANTS[variant]
+    bf16, channels_last, batched, small_map_gemm = VARIANTS[variant]
     features = dataset_to_policy_features(meta.features)
     cfg = ClassKnnConfig(
         device=setting.device,
@@ -191,6 +193,10 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
         policy.to(setting.device)
     if not batched:
         policy.encoder.augment.random_crop = loop_random_crop(policy.encoder.augment)
+    if not small_map_gemm:  # every weight gradient by oneDNN's own convolution kernel
+        for module in policy.modules():
+            if isinstance(module, SmallMapConv2d):
+                module.max_output_area = 0
     policy.train()
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     scheduler = cfg.get_scheduler_preset().build(optimizer, num_training_steps=10_000)

@@ -21,6 +21,8 @@ from lerobot.policies.utils import get_output_shape
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
+from .small_map_conv import use_small_map_convs
+
 if TYPE_CHECKING:  # the stage modules take a config, they do not depend on the policy package
     from .policies.class_knn.configuration_class_knn import ClassKnnConfig
 
@@ -110,7 +112,9 @@ def build_resnet_trunk(
     swapped for GroupNorm.
 
     Unlike LeRobot's Diffusion encoder, GroupNorm is allowed on top of ImageNet weights: the paper (and
-    Diffusion Policy's reference code) keep the ImageNet convolutions and start the norms fresh.
+    Diffusion Policy's reference code) keep the ImageNet convolutions and start the norms fresh. The
+    convolutions become SmallMapConv2d (same parameters and keys): bf16 CPU training's weight gradients on
+    layer4's tiny maps then run as one GEMM, several times faster than oneDNN's kernel there.
     """
     try:
         model = getattr(torchvision.models, backbone)(weights=weights)
@@ -129,7 +133,7 @@ def build_resnet_trunk(
             predicate=lambda m: isinstance(m, nn.BatchNorm2d),
             func=lambda m: nn.GroupNorm(num_groups=m.num_features // 16, num_channels=m.num_features),
         )
-    return trunk
+    return use_small_map_convs(trunk)
 
 
 def random_crop_offsets(

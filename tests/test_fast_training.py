@@ -1,20 +1,25 @@
-"""Fast CPU pretraining: batched random crop, channels_last, bf16 autocast (train_bf16) of the training step."""
+"""Fast CPU pretraining: batched random crop, channels_last, bf16 autocast (train_bf16), small-map weight
+gradients of the training step."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F  # noqa: N812
 from conftest import preprocessed_batch, tiny_config
 
 from lerobot_class.encoder import (
     ImageAugment,
     batched_crop,
     bf16_autocast_support,
+    build_resnet_trunk,
     random_crop_offsets,
 )
 from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+from lerobot_class.small_map_conv import DEFAULT_MAX_OUTPUT_AREA, SmallMapConv2d, conv_weight_grad_gemm
 
 
 def literal_crops(x: torch.Tensor, offsets: torch.Tensor, crop_hw: tuple[int, int]) -> torch.Tensor:
@@ -229,3 +234,95 @@ def test_channels_last_gives_the_same_features_and_round_trips(make_policy, batc
     nhwc.save_pretrained(tmp_path / "ckpt")  # safetensors needs contiguous tensors: must not raise
     loaded = ClassKnnPolicy.from_pretrained(tmp_path / "ckpt").eval()
     torch.testing.assert_close(loaded.embed(batch), nhwc.embed(batch), rtol=0, atol=0)
+
+
+# ---------------------------------------------------------------------- small-map weight gradients
+CONV_CASES = [  # (in, out, kernel, stride, padding, input hw): layer4's 3x3 and 1x1 convs, and odd shapes
+    (16, 24, 3, 1, 1, (2, 2)),
+    (8, 16, 3, 2, 1, (4, 3)),
+    (8, 16, 1, 2, 0, (4, 4)),
+    (3, 8, 7, 2, 3, (9, 11)),
+]
+
+
+@pytest.mark.parametrize(("c_in", "c_out", "k", "stride", "pad", "hw"), CONV_CASES)
+def test_gemm_weight_grad_equals_autograd_of_conv2d(c_in, c_out, k, stride, pad, hw):
+    """The GEMM formulation against autograd's own conv2d weight gradient, in float64 (no rounding to hide)."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(5, c_in, *hw, dtype=torch.float64, generator=gen)
+    weight = torch.randn(c_out, c_in, k, k, dtype=torch.float64, generator=gen, requires_grad=True)
+    y = F.conv2d(x, weight, stride=stride, padding=pad)
+    grad_out = torch.randn(y.shape, dtype=torch.float64, generator=gen)
+    (expected,) = torch.autograd.grad(y, weight, grad_out)
+    got = conv_weight_grad_gemm(grad_out, x, (k, k), (stride, stride), (pad, pad))
+    assert got.shape == weight.shape
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def stock_and_small_map(c_in, c_out, k, stride, pad):
+    torch.manual_seed(0)
+    stock = torch.nn.Conv2d(c_in, c_out, k, stride=stride, padding=pad, bias=False)
+    return stock, SmallMapConv2d.from_conv(copy.deepcopy(stock))
+
+
+@pytest.mark.parametrize(("c_in", "c_out", "k", "stride", "pad", "hw"), CONV_CASES)
+def test_small_map_conv_matches_the_stock_conv_under_bf16_autocast(c_in, c_out, k, stride, pad, hw):
+    stock, small = stock_and_small_map(c_in, c_out, k, stride, pad)
+    small.max_output_area = 10_000  # every case through the GEMM path
+    x0 = torch.randn(6, c_in, *hw)
+    outputs, grads = [], []
+    for conv in (stock, small):
+        x = x0.clone().requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = conv(x)
+        y.float().square().sum().backward()
+        outputs.append(y)
+        grads.append((x.grad, conv.weight.grad))
+    assert "GemmWeightGrad" in type(outputs[1].grad_fn).__name__
+    assert outputs[1].dtype == outputs[0].dtype == torch.bfloat16
+    torch.testing.assert_close(outputs[1], outputs[0], rtol=0, atol=0)  # the same forward kernel
+    for got, expected in zip(grads[1], grads[0], strict=True):
+        assert got.dtype == expected.dtype == torch.float32  # the fp32 parameter gets an fp32 gradient
+        scale = expected.abs().max()
+        assert (got - expected).abs().max() <= 2e-2 * scale  # bf16 rounding of the two summation orders
+
+
+def test_small_map_conv_takes_the_gemm_path_only_where_it_is_faster():
+    _, small = stock_and_small_map(8, 8, 3, 1, 1)
+
+    def path(hw, autocast=True, grad=True, area=None):
+        if area is not None:
+            small.max_output_area = area
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast), torch.set_grad_enabled(grad):
+            y = small(torch.randn(2, 8, *hw))
+        small.max_output_area = DEFAULT_MAX_OUTPUT_AREA
+        return "GemmWeightGrad" in type(y.grad_fn).__name__ if y.grad_fn is not None else False
+
+    assert path((3, 3))  # a 3x3 output map: layer4 at 96x96
+    assert not path((4, 4))  # 16 pixels: oneDNN is faster there
+    assert not path((3, 3), autocast=False)  # fp32: the GEMM never wins
+    assert not path((3, 3), grad=False)  # acting and the EMA encoder: forward only
+    assert not path((3, 3), area=0)  # switched off
+
+
+def test_trunk_convs_share_torchvision_parameters_and_rng_stream():
+    """The swap to SmallMapConv2d re-initialises nothing: same weights, same RNG draws after, same keys."""
+    import torchvision
+    from lerobot.policies.diffusion.modeling_diffusion import _replace_submodules
+
+    torch.manual_seed(3)
+    trunk = build_resnet_trunk("resnet18", None, use_group_norm=True)
+    after = torch.rand(3)
+    torch.manual_seed(3)
+    model = torchvision.models.resnet18(weights=None)
+    reference = _replace_submodules(
+        torch.nn.Sequential(*list(model.children())[:8]),
+        predicate=lambda m: isinstance(m, torch.nn.BatchNorm2d),
+        func=lambda m: torch.nn.GroupNorm(m.num_features // 16, m.num_features),
+    )
+    torch.testing.assert_close(torch.rand(3), after, rtol=0, atol=0)
+    assert trunk.state_dict().keys() == reference.state_dict().keys()
+    for key, value in reference.state_dict().items():
+        torch.testing.assert_close(trunk.state_dict()[key], value, rtol=0, atol=0)
+    convs = [m for m in trunk.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 20 and all(type(m) is SmallMapConv2d for m in convs)
