@@ -265,11 +265,16 @@ def stock_and_small_map(c_in, c_out, k, stride, pad):
     return stock, SmallMapConv2d.from_conv(copy.deepcopy(stock))
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
 @pytest.mark.parametrize(("c_in", "c_out", "k", "stride", "pad", "hw"), CONV_CASES)
-def test_small_map_conv_matches_the_stock_conv_under_bf16_autocast(c_in, c_out, k, stride, pad, hw):
+def test_small_map_conv_matches_the_stock_conv_under_bf16_autocast(
+    c_in, c_out, k, stride, pad, hw, channels_last
+):
     stock, small = stock_and_small_map(c_in, c_out, k, stride, pad)
     small.max_output_area = 10_000  # every case through the GEMM path
     x0 = torch.randn(6, c_in, *hw)
+    if channels_last:  # --policy.channels_last=true: NHWC activations reach every convolution
+        x0 = x0.contiguous(memory_format=torch.channels_last)
     outputs, grads = [], []
     for conv in (stock, small):
         x = x0.clone().requires_grad_(True)
