@@ -1,5 +1,6 @@
 """Samples/s of class_knn's real training step: today's code vs the fast CPU path (batched crop,
-channels_last, bf16 autocast, GEMM weight gradients on small maps), at the dataset's resolution and at the CPU preset (`resize_shape` 64x64).
+channels_last, bf16 autocast, GEMM weight gradients on small maps), at the dataset's resolution and at the
+CPU preset (`resize_shape` 64x64).
 
 The step is lerobot-train's own `update_policy` (forward with the pair lookup and the soft InfoNCE loss,
 backward, gradient clipping, LARS step, `policy.update()` = EMA). "baseline" is today's code: fp32,

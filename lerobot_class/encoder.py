@@ -21,7 +21,7 @@ from lerobot.policies.utils import get_output_shape
 from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
-from .small_map_conv import use_small_map_convs
+from .small_map_conv import SmallMapConv2d
 
 if TYPE_CHECKING:  # the stage modules take a config, they do not depend on the policy package
     from .policies.class_knn.configuration_class_knn import ClassKnnConfig
@@ -133,7 +133,9 @@ def build_resnet_trunk(
             predicate=lambda m: isinstance(m, nn.BatchNorm2d),
             func=lambda m: nn.GroupNorm(num_groups=m.num_features // 16, num_channels=m.num_features),
         )
-    return use_small_map_convs(trunk)
+    return _replace_submodules(  # the same parameters and keys (from_conv shares them)
+        root_module=trunk, predicate=lambda m: type(m) is nn.Conv2d, func=SmallMapConv2d.from_conv
+    )
 
 
 def random_crop_offsets(

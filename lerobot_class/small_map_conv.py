@@ -105,13 +105,3 @@ class SmallMapConv2d(nn.Conv2d):
             bf16 = torch.bfloat16
             return _GemmWeightGradConv.apply(x.to(bf16), self.weight.to(bf16), self.stride, self.padding)
         return super().forward(x)
-
-
-def use_small_map_convs(module: nn.Module) -> nn.Module:
-    """Every plain nn.Conv2d under `module` becomes a SmallMapConv2d (parameters and state-dict keys kept)."""
-    for name, child in module.named_children():
-        if type(child) is nn.Conv2d:
-            setattr(module, name, SmallMapConv2d.from_conv(child))
-        else:
-            use_small_map_convs(child)
-    return module
