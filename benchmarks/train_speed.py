@@ -5,9 +5,10 @@ CPU preset (`resize_shape` 64x64).
 The step is lerobot-train's own `update_policy` (forward with the pair lookup and the soft InfoNCE loss,
 backward, gradient clipping, LARS step, `policy.update()` = EMA). "baseline" is today's code: fp32,
 NCHW, the per-sample torchvision RandomCrop loop. Every ratio is against a baseline measured in the same
-run. Then a fixed-seed pretraining run per precision (fp32 vs bf16, two seeds each: the seed-to-seed gap
-is the noise) reports the contrastive loss and a retrieval metric (the share of frames whose nearest
-neighbour under the EMA encoder is a DTW positive).
+run; "pair memory 4096" is the default step with `pair_memory_size` 4096 (the memory full): what the
+loss's extra candidates and their pair lookup cost. Then a fixed-seed pretraining run per precision (fp32
+vs bf16, two seeds each: the seed-to-seed gap is the noise) reports the contrastive loss and a retrieval
+metric (the share of frames whose nearest neighbour under the EMA encoder is a DTW positive).
 
 The dataset is created here (LeRobotDataset.create, dtype "image", no video): a Push-T-like scene, an agent
 disc following smooth random 2-D target actions and a per-episode block.
@@ -35,12 +36,14 @@ import torch.nn.functional as F  # noqa: N812
 
 logger = logging.getLogger("train_speed_benchmark")
 
-VARIANTS = {  # name -> (train_bf16, channels_last, batched crop, small-map GEMM weight gradients)
-    "baseline": (False, False, False, False),
-    "fp32+crop+CL": (False, True, True, False),
-    "bf16+crop+CL": (True, True, True, True),
-    "bf16+crop, oneDNN weight grads": (True, False, True, False),  # the default before SmallMapConv2d
-    "bf16+crop (default)": (True, False, True, True),  # what ClassKnnConfig ships: channels_last off
+VARIANTS = {  # name -> (train_bf16, channels_last, batched crop, small-map GEMM weight gradients, pair memory)
+    "baseline": (False, False, False, False, 0),
+    "fp32+crop+CL": (False, True, True, False, 0),
+    "bf16+crop+CL": (True, True, True, True, 0),
+    "bf16+crop, oneDNN weight grads": (True, False, True, False, 0),  # the default before SmallMapConv2d
+    "bf16+crop (default)": (True, False, True, True, 0),  # what ClassKnnConfig ships: channels_last off
+    # The default plus `pair_memory_size` 4096 (full from the first timed step): what the memory costs.
+    "bf16+crop, pair memory 4096": (True, False, True, True, 4096),
 }
 
 
@@ -175,7 +178,7 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
     from lerobot_class.policies.class_knn.processor_class_knn import make_class_knn_pre_post_processors
     from lerobot_class.small_map_conv import SmallMapConv2d
 
-    bf16, channels_last, batched, small_map_gemm = VARIANTS[variant]
+    bf16, channels_last, batched, small_map_gemm, memory = VARIANTS[variant]
     features = dataset_to_policy_features(meta.features)
     cfg = ClassKnnConfig(
         device=setting.device,
@@ -185,6 +188,7 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
         spatial_softmax_num_keypoints=setting.keypoints,
         train_bf16=bf16,
         channels_last=channels_last,
+        pair_memory_size=memory,
     )
     cfg.output_features = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
     cfg.input_features = {k: f for k, f in features.items() if k not in cfg.output_features}
@@ -198,6 +202,9 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
         for module in policy.modules():
             if isinstance(module, SmallMapConv2d):
                 module.max_output_area = 0
+    if memory:  # full from the start, as after the first memory / batch steps of a run
+        rows = torch.randint(0, meta.total_frames, (memory,), generator=torch.Generator().manual_seed(seed))
+        policy._memory.push(torch.randn(memory, cfg.feature_dim), rows)
     policy.train()
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     scheduler = cfg.get_scheduler_preset().build(optimizer, num_training_steps=10_000)

@@ -1,4 +1,8 @@
-"""Soft InfoNCE (the paper's Eq. 1): positives weighted by 1 - CDF(DTW), all other frames negatives."""
+"""Soft InfoNCE (the paper's Eq. 1): positives weighted by 1 - CDF(DTW), all other frames negatives.
+
+`FeatureMemory` optionally widens the candidates beyond the batch with the detached features of the last
+few batches, so that a tight quantile K still gives most anchors a positive at a CPU-sized batch.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,14 @@ import torch.nn.functional as F  # noqa: N812
 from torch import Tensor
 
 
-def soft_info_nce(z: Tensor, w: Tensor, temperature: float) -> tuple[Tensor, dict[str, float]]:
+def soft_info_nce(
+    z: Tensor,
+    w: Tensor,
+    temperature: float,
+    memory: Tensor | None = None,
+    memory_w: Tensor | None = None,
+    memory_self: Tensor | None = None,
+) -> tuple[Tensor, dict[str, float]]:
     """Loss of a batch of unnormalised features z (B, D) under soft positive weights w (B, B).
 
     S = z_hat z_hat^T / temperature; log p_ij = S_ij - logsumexp_{k != i} S_ik (the anchor itself is
@@ -15,18 +26,29 @@ def soft_info_nce(z: Tensor, w: Tensor, temperature: float) -> tuple[Tensor, dic
     the anchors that have at least one positive in the batch (the others carry no signal). The diagonal
     of w is ignored: a frame is never its own positive.
 
+    With `memory` (M, D) (detached features of earlier frames), `memory_w` (B, M) their weights and
+    `memory_self` (B, M) where a memory entry is the anchor's own frame, the candidates j and k run over
+    the batch and the memory alike; an anchor's own frame is left out wherever it appears.
+
     Returns the loss and statistics (mean positives per anchor, share of anchors with a positive).
     """
     b = z.shape[0]
     eye = torch.eye(b, dtype=torch.bool, device=z.device)
     w = w.to(z.dtype).masked_fill(eye, 0.0)
     z = F.normalize(z, dim=-1)
-    sim = (z @ z.T) / temperature
-    log_p = sim - torch.logsumexp(sim.masked_fill(eye, float("-inf")), dim=1, keepdim=True)
+    candidates, exclude = z, eye
+    if memory is not None and len(memory):
+        if memory_w is None or memory_self is None:
+            raise ValueError("A memory needs its weights (memory_w) and its own-frame mask (memory_self).")
+        candidates = torch.cat([z, F.normalize(memory.to(z.dtype), dim=-1)])
+        exclude = torch.cat([eye, memory_self.to(torch.bool)], dim=1)
+        w = torch.cat([w, memory_w.to(z.dtype).masked_fill(exclude[:, b:], 0.0)], dim=1)
+    sim = (z @ candidates.T) / temperature
+    log_p = sim - torch.logsumexp(sim.masked_fill(exclude, float("-inf")), dim=1, keepdim=True)
     w_sum = w.sum(dim=1)
     has_pos = w_sum > 0
-    # Zero weights times the (finite) off-diagonal log p; the diagonal is masked out of the sum.
-    per_anchor = -(w * log_p.masked_fill(eye, 0.0)).sum(dim=1)
+    # Zero weights times the (finite) off-diagonal log p; the excluded entries are masked out of the sum.
+    per_anchor = -(w * log_p.masked_fill(exclude, 0.0)).sum(dim=1)
     if has_pos.any():
         loss = (per_anchor[has_pos] / w_sum[has_pos]).mean()
     else:
@@ -36,3 +58,27 @@ def soft_info_nce(z: Tensor, w: Tensor, temperature: float) -> tuple[Tensor, dic
         "anchors_with_positive": float(has_pos.float().mean()),
     }
     return loss, stats
+
+
+class FeatureMemory:
+    """FIFO of the last `size` training frames: their detached features and dataset rows (per process)."""
+
+    def __init__(self, size: int):
+        if size < 1:
+            raise ValueError(f"A feature memory needs size >= 1, got {size}.")
+        self.size = size
+        self.features: Tensor | None = None
+        self.rows = torch.empty(0, dtype=torch.long)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def push(self, features: Tensor, rows: Tensor) -> None:
+        """Append a batch (its newest `size` frames if larger), dropping the oldest beyond `size`."""
+        features, rows = features.detach()[-self.size :], rows.detach().to(torch.long).cpu()[-self.size :]
+        if self.features is None:
+            self.features = features.clone()
+            self.rows = rows.clone()
+            return
+        self.features = torch.cat([self.features, features.to(self.features)])[-self.size :]
+        self.rows = torch.cat([self.rows, rows])[-self.size :]

@@ -77,6 +77,10 @@ class ClassKnnConfig(PreTrainedConfig):
             "aeon" (the reference, slow).
         pair_cache_dir: where the cache lives (default: `<dataset root>/class_pairs`).
         online_sample_size: frames sampled to estimate the online mode's threshold and CDF.
+        pair_memory_size: the detached features of the last `pair_memory_size` training frames join each
+            batch as extra positives and negatives of the loss (0: the batch alone, as the paper); lets a
+            tight pair_quantile give most anchors a positive at a small batch. Needs a cache (not "online").
+            Per process and not checkpointed: a resumed run refills it within pair_memory_size / batch steps.
     Encoder:
         vision_backbone: a torchvision ResNet ("resnet18" in the paper).
         resnet_stages: residual stages of the backbone kept (4: the whole trunk, stride 32, the paper's; 3 drops
@@ -143,6 +147,7 @@ class ClassKnnConfig(PreTrainedConfig):
     pair_engine: str = "auto"
     pair_cache_dir: str | None = None
     online_sample_size: int = 2048
+    pair_memory_size: int = 0
 
     # Encoder.
     vision_backbone: str = "resnet18"
@@ -190,6 +195,15 @@ class ClassKnnConfig(PreTrainedConfig):
             raise ValueError(f"pair_quantile must lie strictly between 0 and 1, got {self.pair_quantile}.")
         if self.pair_mode not in PAIR_MODES:
             raise ValueError(f"pair_mode must be one of {PAIR_MODES}, got {self.pair_mode!r}.")
+        if self.pair_memory_size < 0:
+            raise ValueError(
+                f"pair_memory_size must be >= 0 (0 disables the memory), got {self.pair_memory_size}."
+            )
+        if self.pair_memory_size and self.pair_mode == "online":
+            raise ValueError(
+                "pair_memory_size needs the positives of a pair cache, which pair_mode='online' does not build: "
+                "use pair_mode='precomputed' (or 'approximate'), or set pair_memory_size=0."
+            )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})."

@@ -15,6 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 from draccus.utils import DecodingError
@@ -37,7 +38,7 @@ from ...heldout import (
     sweep_temperatures,
     tau_nn_sweep,
 )
-from ...loss import soft_info_nce
+from ...loss import FeatureMemory, soft_info_nce
 from ...pairs.lookup import PairLookup
 from ...retrieval import FaissBankIndex, knn_action_chunk
 from .configuration_class_knn import ClassKnnConfig
@@ -101,6 +102,8 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
         self._frames: DatasetActions | None = None
         self._lookup: PairLookup | None = None
+        # Detached features of the last batches, extra candidates of the loss (pair_memory_size > 0).
+        self._memory = FeatureMemory(config.pair_memory_size) if config.pair_memory_size else None
         if dataset_meta is not None:
             self._prepare_pairs(dataset_meta)
         # Held-out retrieval metric (training only): the encoder's starting weights, the untrained figure
@@ -170,10 +173,23 @@ class ClassKnnPolicy(PreTrainedPolicy):
             )
         if online:
             return self._online.weights(batch[ACTION]).to(batch[ACTION].device)
+        return torch.from_numpy(self._lookup.weights(self.batch_rows(batch))).to(batch["index"].device)
+
+    def batch_rows(self, batch: dict[str, Tensor]) -> np.ndarray:
+        """The pair cache's frame rows of the batch, from its frame `index`."""
         if "index" not in batch:
             raise KeyError("CLASS pretraining needs the batch's frame 'index' (LeRobotDataset provides it).")
-        rows = self._frames.rows(batch["index"].detach().cpu().numpy().reshape(-1))
-        return torch.from_numpy(self._lookup.weights(rows)).to(batch["index"].device)
+        return self._frames.rows(batch["index"].detach().cpu().numpy().reshape(-1))
+
+    def memory_terms(self, rows: np.ndarray, device: torch.device) -> dict[str, Tensor]:
+        """soft_info_nce's memory arguments for a batch's frame rows: the remembered frames' features, their
+        weights to the batch and where a remembered frame is the anchor's own."""
+        remembered = self._memory.rows.numpy()
+        return {
+            "memory": self._memory.features.to(device),
+            "memory_w": torch.from_numpy(self._lookup.weights(rows, remembered)).to(device),
+            "memory_self": torch.from_numpy(rows[:, None] == remembered[None, :]).to(device),
+        }
 
     # -------------------------------------------------------------------------------------- training
     def get_optim_params(self) -> list[torch.nn.Parameter]:
@@ -182,11 +198,16 @@ class ClassKnnPolicy(PreTrainedPolicy):
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         w = self.batch_weights(batch)
         device = next(self.encoder.parameters()).device
+        use_memory = self._memory is not None and self.training
+        rows = self.batch_rows(batch) if use_memory else None
+        memory = self.memory_terms(rows, device) if use_memory and len(self._memory) else {}
         with training_autocast(self.config.train_bf16, device):  # bf16 where native (train_bf16)
             z = self.encoder(batch, augment=self.training)
         # The loss in fp32, also under lerobot-train's own autocast: logits are cosines / 0.05.
         with torch.autocast(device.type, enabled=False):
-            loss, stats = soft_info_nce(z.float(), w, self.config.temperature)
+            loss, stats = soft_info_nce(z.float(), w, self.config.temperature, **memory)
+        if use_memory:
+            self._memory.push(z.detach().float(), torch.from_numpy(rows))
         return loss, {"contrastive_loss": float(loss.detach()), **stats, **self._heldout_log}
 
     def update(self) -> None:
