@@ -204,7 +204,7 @@ def build(meta, setting: Setting, variant: str, resize: int | None, seed: int):
                 module.max_output_area = 0
     if memory:  # full from the start, as after the first memory / batch steps of a run
         rows = torch.randint(0, meta.total_frames, (memory,), generator=torch.Generator().manual_seed(seed))
-        policy._memory.push(torch.randn(memory, cfg.feature_dim), rows)
+        policy.memory.push(torch.randn(memory, cfg.feature_dim), rows)
     policy.train()
     optimizer = cfg.get_optimizer_preset().build(policy.get_optim_params())
     scheduler = cfg.get_scheduler_preset().build(optimizer, num_training_steps=10_000)
@@ -220,10 +220,11 @@ class StepParts:
 
         self.seconds = 0.0
         self.modeling, self._loss = modeling, modeling.soft_info_nce
-        self._patched = [(p, p.batch_weights, p.ema.update) for p in policies]
+        self._patched = [(p, p.batch_weights, p.memory_terms, p.ema.update) for p in policies]
         modeling.soft_info_nce = self._timed(self._loss)
-        for policy, weights, ema_update in self._patched:
+        for policy, weights, memory_terms, ema_update in self._patched:
             policy.batch_weights = self._timed(weights)
+            policy.memory_terms = self._timed(memory_terms)  # the batch-against-memory lookup
             policy.ema.update = self._timed(ema_update)
 
     def _timed(self, fn):
@@ -238,8 +239,9 @@ class StepParts:
 
     def restore(self) -> None:
         self.modeling.soft_info_nce = self._loss
-        for policy, weights, ema_update in self._patched:
+        for policy, weights, memory_terms, ema_update in self._patched:
             policy.batch_weights = weights
+            policy.memory_terms = memory_terms
             policy.ema.update = ema_update
 
 
@@ -323,8 +325,7 @@ def nn_positive_rate(policy, batches: Batches, rows: torch.Tensor) -> tuple[floa
     policy.train()
     z = F.normalize(z.float(), dim=-1).cpu()  # the pair weights below live on the CPU
     sim = (z @ z.T).fill_diagonal_(-2.0)
-    w = torch.from_numpy(policy._lookup.weights(policy._frames.rows(batches.index[rows].numpy())))
-    w.fill_diagonal_(0.0)
+    w = policy.batch_weights({"index": batches.index[rows]})
     has = (w > 0).any(dim=1)
     hit = (w[torch.arange(len(rows)), sim.argmax(dim=1)] > 0)[has]
     chance = ((w > 0).sum(dim=1)[has] / (len(rows) - 1)).mean()

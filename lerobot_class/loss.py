@@ -75,10 +75,9 @@ class FeatureMemory:
 
     def push(self, features: Tensor, rows: Tensor) -> None:
         """Append a batch (its newest `size` frames if larger), dropping the oldest beyond `size`."""
-        features, rows = features.detach()[-self.size :], rows.detach().to(torch.long).cpu()[-self.size :]
-        if self.features is None:
-            self.features = features.clone()
-            self.rows = rows.clone()
-            return
-        self.features = torch.cat([self.features, features.to(self.features)])[-self.size :]
-        self.rows = torch.cat([self.rows, rows])[-self.size :]
+        features, rows = features.detach(), rows.detach().to(torch.long).cpu()
+        if self.features is not None:
+            features = torch.cat([self.features, features.to(self.features)])
+            rows = torch.cat([self.rows, rows])
+        # A copy, so that the memory never holds a view of the caller's (larger) tensors.
+        self.features, self.rows = features[-self.size :].clone(), rows[-self.size :].clone()

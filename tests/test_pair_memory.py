@@ -80,6 +80,11 @@ def test_feature_memory_keeps_the_newest_frames_in_order():
     torch.testing.assert_close(memory.features[:, 0], memory.rows.float())
     memory.push(torch.zeros(7, 2), torch.arange(7))  # a batch larger than the memory: its newest frames
     assert memory.rows.tolist() == [2, 3, 4, 5, 6]
+    first, rows = torch.ones(2, 2), torch.arange(2)
+    fresh = FeatureMemory(5)
+    fresh.push(first, rows)
+    first.add_(1.0), rows.add_(1)  # the caller reuses its tensors: the memory holds its own copy
+    assert fresh.features.tolist() == [[1.0, 1.0]] * 2 and fresh.rows.tolist() == [0, 1]
     with pytest.raises(ValueError, match="size >= 1"):
         FeatureMemory(0)
 
@@ -108,14 +113,14 @@ def test_policy_memory_adds_earlier_frames_as_positives(pusht_dataset, pusht_met
     batch = preprocessed_batch(repo_id, root, policy)
     policy.train()
     _, first = policy.forward(batch)  # nothing remembered yet: the batch alone
-    assert len(policy._memory) == 8
+    assert len(policy.memory) == 8
     loss, second = policy.forward(batch)  # the same frames remembered: each has more positives now
     loss.backward()
     assert second["positives_per_anchor"] > first["positives_per_anchor"]
-    assert len(policy._memory) == 16 and policy._memory.rows.tolist() == batch["index"].tolist() * 2
+    assert len(policy.memory) == 16 and policy.memory.rows.tolist() == batch["index"].tolist() * 2
     policy.eval()
     policy.forward(batch)  # evaluation never writes the memory
-    assert len(policy._memory) == 16
+    assert len(policy.memory) == 16
 
 
 def test_memory_config_errors_name_the_fix(pusht_meta):

@@ -23,7 +23,7 @@ class PairLookup:
         """(B, C) float32: w[a, b] = weight of frames (rows[a], cols[b]) if positive, else 0 (also for one
         frame with itself); `cols` defaults to `rows`, the batch's own (B, B) matrix."""
         rows = np.asarray(rows, dtype=np.int64)
-        for r in (rows, cols if cols is not None else rows):
+        for r in (rows,) if cols is None else (rows, cols):
             r = np.asarray(r)
             if r.size and (r.min() < 0 or r.max() >= self.n_frames):
                 raise IndexError(f"Frame rows must lie in [0, {self.n_frames}); got {r.min()}..{r.max()}.")

@@ -162,8 +162,9 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self._frames, pairs = load_dataset_pairs(self.config, meta, self._dataset_stats)
         self._lookup = PairLookup(pairs)
 
-    def batch_weights(self, batch: dict[str, Tensor]) -> Tensor:
-        """(B, B) soft positive weights of the batch, from the cache via the batch's frame `index`."""
+    def batch_weights(self, batch: dict[str, Tensor], rows: np.ndarray | None = None) -> Tensor:
+        """(B, B) soft positive weights of the batch, from the cache via the batch's frame `index` (or its
+        cache `rows`, where the caller has them already)."""
         online = self.config.pair_mode == "online"
         if self._frames is None or (getattr(self, "_online", None) if online else self._lookup) is None:
             raise RuntimeError(
@@ -173,13 +174,19 @@ class ClassKnnPolicy(PreTrainedPolicy):
             )
         if online:
             return self._online.weights(batch[ACTION]).to(batch[ACTION].device)
-        return torch.from_numpy(self._lookup.weights(self.batch_rows(batch))).to(batch["index"].device)
+        rows = self.batch_rows(batch) if rows is None else rows
+        return torch.from_numpy(self._lookup.weights(rows)).to(batch["index"].device)
 
     def batch_rows(self, batch: dict[str, Tensor]) -> np.ndarray:
         """The pair cache's frame rows of the batch, from its frame `index`."""
         if "index" not in batch:
             raise KeyError("CLASS pretraining needs the batch's frame 'index' (LeRobotDataset provides it).")
         return self._frames.rows(batch["index"].detach().cpu().numpy().reshape(-1))
+
+    @property
+    def memory(self) -> FeatureMemory | None:
+        """The loss's memory of earlier training frames (None when pair_memory_size is 0)."""
+        return self._memory
 
     def memory_terms(self, rows: np.ndarray, device: torch.device) -> dict[str, Tensor]:
         """soft_info_nce's memory arguments for a batch's frame rows: the remembered frames' features, their
@@ -196,10 +203,10 @@ class ClassKnnPolicy(PreTrainedPolicy):
         return [p for p in self.encoder.parameters() if p.requires_grad]
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
-        w = self.batch_weights(batch)
         device = next(self.encoder.parameters()).device
         use_memory = self._memory is not None and self.training
         rows = self.batch_rows(batch) if use_memory else None
+        w = self.batch_weights(batch, rows)
         memory = self.memory_terms(rows, device) if use_memory and len(self._memory) else {}
         with training_autocast(self.config.train_bf16, device):  # bf16 where native (train_bf16)
             z = self.encoder(batch, augment=self.training)
