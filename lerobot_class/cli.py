@@ -370,10 +370,11 @@ def run_pairs(cfg: PairsConfig) -> int:
 
 def run_bank(cfg: BankConfig) -> int:
     """Rebuild the bank of a class_knn checkpoint, or make a checkpoint from an exported encoder + a dataset."""
+    import numpy as np  # noqa: PLC0415
     from lerobot.policies.factory import make_policy, make_pre_post_processors  # noqa: PLC0415
 
     from .bank import bank_dataset  # noqa: PLC0415
-    from .encoder_io import read_encoder  # noqa: PLC0415
+    from .encoder_io import encoder_image_stats, read_encoder  # noqa: PLC0415
     from .policies.class_knn.modeling_class_knn import ClassKnnPolicy  # noqa: PLC0415
 
     meta = dataset_metadata(cfg.dataset.repo_id, cfg.dataset.root)
@@ -391,7 +392,10 @@ def run_bank(cfg: BankConfig) -> int:
         _require(
             cfg.output_dir, "--output_dir", "where to write the new checkpoint (with --policy.encoder_path)"
         )
-        _, spec, _ = read_encoder(cfg.policy.encoder_path)
+        _, spec, encoder_meta = read_encoder(cfg.policy.encoder_path)
+        for camera, camera_stats in encoder_image_stats(encoder_meta).items():  # as the encoder was trained
+            stats = {n: np.asarray(v, dtype=np.float32) for n, v in camera_stats.items()}
+            meta.stats[camera] = {**meta.stats.get(camera, {}), **stats}
         policy_cfg = ClassKnnConfig(
             encoder_path=cfg.policy.encoder_path, device=cfg.policy.device or "cpu", push_to_hub=False,
             **spec.config_fields(),

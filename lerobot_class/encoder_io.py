@@ -1,7 +1,7 @@
 """A CLASS encoder on disk: what it was built for (`EncoderSpec`), and how to find, check and load one.
 
-An exported encoder is a folder with `encoder_config.json` (format, version, spec, training info) and
-`model.safetensors` (the EMA encoder's weights, keys `rgb.backbone.*` / `rgb.pool.*` or `state.*`). Both
+An exported encoder is a folder with `encoder_config.json` (format, version, spec, the camera images'
+mean/std it was trained with, training info) and `model.safetensors` (the EMA encoder's weights, keys `rgb.backbone.*` / `rgb.pool.*` or `state.*`). Both
 policies and the CLI read encoders through this module only; `export.py` writes them.
 """
 
@@ -13,8 +13,10 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.utils.constants import IMAGENET_STATS
 from safetensors.torch import load_file
 
 from .encoder import ObservationEncoder
@@ -210,14 +212,51 @@ def weights_architecture(state: dict[str, torch.Tensor]) -> str:
     return f"{name} ({norm}{stages_kept})"
 
 
-def load_encoder_weights(encoder: torch.nn.Module, path_or_repo: str | Path, config: ClassKnnConfig) -> None:
+def encoder_image_stats(meta: dict[str, Any]) -> dict[str, dict[str, list]]:
+    """Per camera key, the mean/std its images were normalised with in training (encoder_config.json's
+    `image_stats`). Encoders exported without them get LeRobot's ImageNet statistics, what lerobot-train
+    normalises camera images with unless `--dataset.use_imagenet_stats=false`."""
+    saved = meta.get("image_stats") or {}
+    cameras = meta["spec"]["camera_keys"]
+    return {k: saved.get(k) or {n: list(v) for n, v in IMAGENET_STATS.items()} for k in cameras}
+
+
+def _flat(values: Any) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64).reshape(-1)
+
+
+def check_image_stats(meta: dict[str, Any], dataset_stats: dict | None, source: str | Path) -> None:
+    """Warn where the dataset's camera mean/std (what this run's preprocessor will use) are not the ones the
+    encoder was trained with: its features would then be those of images it never saw."""
+    for camera, trained in encoder_image_stats(meta).items():
+        given = (dataset_stats or {}).get(camera, {})
+        if not ("mean" in given and "std" in given) or all(
+            np.allclose(_flat(given[n]), _flat(trained[n]), atol=1e-4) for n in ("mean", "std")
+        ):
+            continue
+        logger.warning(
+            "%s was trained on %s images normalised with mean %s / std %s, but this run normalises them "
+            "with mean %s / std %s: its features will be off. Train with the encoder's setting (lerobot-train's "
+            "default --dataset.use_imagenet_stats=true gives ImageNet's, false the dataset's own).",
+            source, camera, *(np.round(_flat(d[n]), 3) for d in (trained, given) for n in ("mean", "std")),
+        )  # fmt: skip
+
+
+def load_encoder_weights(
+    encoder: torch.nn.Module,
+    path_or_repo: str | Path,
+    config: ClassKnnConfig,
+    dataset_stats: dict | None = None,
+) -> None:
     """Load an exported encoder into a freshly built ObservationEncoder of `config`.
 
     An encoder of another architecture is refused by name (both architectures and the flags that match),
-    whether its encoder_config.json says so or only its weights do.
+    whether its encoder_config.json says so or only its weights do. Given the run's `dataset_stats`, camera
+    statistics other than the encoder's training ones are warned about (`check_image_stats`).
     """
     wanted = EncoderSpec.of(config)
-    state, spec, _ = read_encoder(path_or_repo)
+    state, spec, meta = read_encoder(path_or_repo)
+    check_image_stats(meta, dataset_stats, path_or_repo)
     spec.check_inputs(wanted.to_json(), path_or_repo)
     spec.check_architecture(wanted, path_or_repo)
     try:

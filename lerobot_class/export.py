@@ -11,6 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from safetensors.torch import save_file
 
 from .atomic import atomic_folder
@@ -43,6 +44,7 @@ def export_encoder(
         "format": "class_encoder",
         "version": FORMAT_VERSION,
         "spec": EncoderSpec.of(policy.config).to_json(),
+        "image_stats": _image_stats(policy, policy_path),
         "training": {"dataset": info["dataset"], "steps": steps, "settings": _jsonable(policy.config)},
     }
     how = (
@@ -62,6 +64,28 @@ def export_encoder(
     if push_to_hub:
         push_encoder(output, repo_id)
     return output
+
+
+def _image_stats(policy: ClassKnnPolicy, policy_path: Path) -> dict[str, dict[str, list]] | None:
+    """The mean/std the checkpoint's preprocessor normalises each camera with (lerobot-train's default:
+    ImageNet's), so that whoever builds a bank from the encoder feeds it images normalised the same way."""
+    from lerobot.policies.factory import make_pre_post_processors  # noqa: PLC0415
+
+    if not (policy_path / "policy_preprocessor.json").exists():
+        logger.warning(
+            "%s has no policy_preprocessor.json: the export records no image statistics", policy_path
+        )
+        return None
+    pre, _ = make_pre_post_processors(
+        policy.config,
+        pretrained_path=str(policy_path),
+        preprocessor_overrides={"device_processor": {"device": "cpu"}},
+    )
+    stats = next(step.stats for step in pre.steps if getattr(step, "stats", None))
+    return {
+        k: {n: np.asarray(stats[k][n], dtype=np.float64).tolist() for n in ("mean", "std")}
+        for k in policy.config.image_features
+    }
 
 
 def _jsonable(config: Any) -> dict[str, Any]:

@@ -124,6 +124,30 @@ def test_train_then_eval_aloha(aloha_ckpt, env_type, tmp_path):
 
 
 @pytest.mark.slow
+def test_bank_from_an_exported_encoder_normalises_images_as_training_did(pusht_ckpt, pusht_dataset, tmp_path):
+    """lerobot-train normalises camera images with ImageNet's mean/std (its default), not the dataset's: a bank
+    built from the exported encoder (`lerobot-class bank --policy.encoder_path`) must do the same, or its keys
+    are features of images the encoder never saw. On the training data it equals the checkpoint's own bank."""
+    import torch
+    from lerobot.utils.constants import IMAGENET_STATS
+
+    from lerobot_class.cli import main
+    from lerobot_class.export import export_encoder
+    from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
+
+    repo_id, root = pusht_dataset
+    encoder = export_encoder(pusht_ckpt, tmp_path / "encoder")
+    saved = json.loads((encoder / "encoder_config.json").read_text())["image_stats"]["observation.image"]
+    for name, imagenet in IMAGENET_STATS.items():
+        np.testing.assert_allclose(saved[name], imagenet, rtol=1e-6)
+    out = tmp_path / "from_encoder"
+    assert main(["bank", f"--policy.encoder_path={encoder}", f"--dataset.repo_id={repo_id}",
+                 f"--dataset.root={root}", f"--output_dir={out}"]) == 0  # fmt: skip
+    original = ClassKnnPolicy.from_pretrained(pusht_ckpt)
+    torch.testing.assert_close(ClassKnnPolicy.from_pretrained(out).bank_keys, original.bank_keys)
+
+
+@pytest.mark.slow
 def test_class_diffusion_trains_and_evaluates(trained, pusht_dataset, tmp_path):
     """CLASS-DP: LeRobot's Diffusion Policy started from an exported CLASS encoder, through the real CLIs."""
     from safetensors.torch import load_file

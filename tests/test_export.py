@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from conftest import tiny_config
+from lerobot.utils.constants import IMAGENET_STATS
 
-from lerobot_class.encoder_io import load_encoder
+from lerobot_class.encoder_io import encoder_image_stats, load_encoder
 from lerobot_class.export import export_encoder, push_encoder
 from lerobot_class.policies.class_knn.modeling_class_knn import ClassKnnPolicy
 
@@ -39,6 +41,20 @@ def test_class_knn_from_exported_encoder_acts_like_the_original(exported, pusht_
     fresh.eval()
     torch.testing.assert_close(fresh.bank_keys, original.bank_keys)
     torch.testing.assert_close(fresh.predict_action_chunk(batch), original.predict_action_chunk(batch))
+
+
+def test_an_encoder_on_other_image_statistics_is_warned_about(exported, pusht_meta, caplog):
+    *_, out = exported  # trained on the dataset's own image stats (the fixture's processors)
+    cfg = tiny_config(pusht_meta, encoder_path=str(out))
+    with caplog.at_level("WARNING", logger="lerobot_class.encoder_io"):
+        ClassKnnPolicy(cfg, dataset_stats=pusht_meta.stats)
+    assert "normalised" not in caplog.text
+    imagenet = {**pusht_meta.stats, "observation.image": {**pusht_meta.stats["observation.image"], **{
+        k: np.asarray(v) for k, v in IMAGENET_STATS.items()}}}  # fmt: skip
+    with caplog.at_level("WARNING", logger="lerobot_class.encoder_io"):
+        ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(out)), dataset_stats=imagenet)
+    assert "observation.image images normalised with mean" in caplog.text
+    assert "--dataset.use_imagenet_stats" in caplog.text
 
 
 def test_bad_encoder_paths(exported, pusht_meta, tmp_path):
@@ -114,3 +130,15 @@ def test_bank_command_rebuilds_and_builds_from_an_encoder(exported, pusht_datase
     assert (from_encoder / "policy_preprocessor.json").exists()
     new = ClassKnnPolicy.from_pretrained(from_encoder).eval()
     assert new.config.bank_size == original.config.bank_size
+    torch.testing.assert_close(new.bank_keys, original.bank_keys)  # images normalised as in training
+
+
+def test_export_records_the_image_statistics_of_training(exported, pusht_meta):
+    *_, out = exported
+    meta = json.loads((out / "encoder_config.json").read_text())
+    for name in ("mean", "std"):  # this checkpoint's processors were saved with the dataset's own stats
+        np.testing.assert_allclose(
+            meta["image_stats"]["observation.image"][name], pusht_meta.stats["observation.image"][name]
+        )
+    del meta["image_stats"]  # an encoder exported before the field: LeRobot's default, ImageNet's
+    assert encoder_image_stats(meta) == {"observation.image": {k: list(v) for k, v in IMAGENET_STATS.items()}}

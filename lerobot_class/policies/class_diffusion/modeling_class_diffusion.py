@@ -8,7 +8,7 @@ from typing import Any
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
 from ...data import check_video_files
-from ...encoder_io import read_encoder, weights_architecture
+from ...encoder_io import check_image_stats, read_encoder, weights_architecture
 from ...hub import class_model_card, policy_card_loading
 from ..class_knn.modeling_class_knn import checkpoint_config_errors
 from .configuration_class_diffusion import ClassDiffusionConfig
@@ -47,12 +47,13 @@ class ClassDiffusionPolicy(DiffusionPolicy):
             check_video_files(kwargs["dataset_meta"])  # a truncated video is named before training starts
         super().__init__(config, **kwargs)
         if config.encoder_path and config.image_features:
-            self._load_class_encoder(config)
+            self._load_class_encoder(config, getattr(kwargs.get("dataset_meta"), "stats", None))
 
-    def _load_class_encoder(self, config: ClassDiffusionConfig) -> None:
+    def _load_class_encoder(self, config: ClassDiffusionConfig, dataset_stats: dict | None = None) -> None:
         """Copy the CLASS `rgb.backbone` / `rgb.pool` weights into every Diffusion RGB encoder."""
-        state, spec, _ = read_encoder(config.encoder_path)
+        state, spec, meta = read_encoder(config.encoder_path)
         spec.check_inputs(_encoder_expectations(config), config.encoder_path)
+        check_image_stats(meta, dataset_stats, config.encoder_path)
         rgb = {k.removeprefix("rgb."): v for k, v in state.items() if k.startswith("rgb.")}
         encoders = self.diffusion.rgb_encoder
         for encoder in encoders if hasattr(encoders, "__iter__") else [encoders]:

@@ -82,7 +82,8 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self.config = config
         self.encoder = ObservationEncoder(config)
         if config.encoder_path:
-            load_encoder_weights(self.encoder, config.encoder_path, config)
+            stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
+            load_encoder_weights(self.encoder, config.encoder_path, config, stats)
         self.ema = EmaCopy(self.encoder, config.ema_power, config.ema_max_decay) if config.use_ema else None
 
         self._dataset_meta = dataset_meta
