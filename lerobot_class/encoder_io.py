@@ -1,8 +1,9 @@
 """A CLASS encoder on disk: what it was built for (`EncoderSpec`), and how to find, check and load one.
 
 An exported encoder is a folder with `encoder_config.json` (format, version, spec, the camera images'
-mean/std it was trained with, training info) and `model.safetensors` (the EMA encoder's weights, keys `rgb.backbone.*` / `rgb.pool.*` or `state.*`). Both
-policies and the CLI read encoders through this module only; `export.py` writes them.
+mean/std it was trained with, training info) and `model.safetensors` (the EMA encoder's weights, keys
+`rgb.backbone.*` / `rgb.pool.*` or `state.*`). Both policies and the CLI read encoders through this module
+only; `export.py` writes them.
 """
 
 from __future__ import annotations
