@@ -80,16 +80,15 @@ class ClassKnnPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.encoder = ObservationEncoder(config)
-        if config.encoder_path:
-            stats = dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
-            load_encoder_weights(self.encoder, config.encoder_path, config, stats)
-        self.ema = EmaCopy(self.encoder, config.ema_power, config.ema_max_decay) if config.use_ema else None
-
         self._dataset_meta = dataset_meta
         self._dataset_stats = (
             dataset_stats if dataset_stats is not None else getattr(dataset_meta, "stats", None)
         )
+        self.encoder = ObservationEncoder(config)
+        if config.encoder_path:
+            load_encoder_weights(self.encoder, config.encoder_path, config, self._dataset_stats)
+        self.ema = EmaCopy(self.encoder, config.ema_power, config.ema_max_decay) if config.use_ema else None
+
         if dataset_meta is not None:
             config.bank_size = int(dataset_meta.total_frames)
         n, t, a = config.bank_size, config.chunk_size, config.action_dim
