@@ -141,6 +141,8 @@ class BankPolicyArgs:
     encoder_path: str | None = None
     # Device of the encoding pass (default: the checkpoint's, or cpu).
     device: str | None = None
+    # Bank chunks relative to each frame's state (true) or absolute (false); default: the checkpoint's, or false.
+    relative_actions: bool | None = None
 
 
 @dataclass
@@ -376,6 +378,7 @@ def run_bank(cfg: BankConfig) -> int:
     from .bank import bank_dataset  # noqa: PLC0415
     from .encoder_io import encoder_image_stats, read_encoder  # noqa: PLC0415
     from .policies.class_knn.modeling_class_knn import ClassKnnPolicy  # noqa: PLC0415
+    from .policies.class_knn.processor_class_knn import normalizer_stats  # noqa: PLC0415
 
     meta = dataset_metadata(cfg.dataset.repo_id, cfg.dataset.root)
     if cfg.policy.path:
@@ -388,6 +391,9 @@ def run_bank(cfg: BankConfig) -> int:
         pre, post = make_pre_post_processors(
             policy.config, pretrained_path=str(path), preprocessor_overrides=overrides
         )
+        relative = cfg.policy.relative_actions
+        if relative is not None and relative != policy.config.relative_actions:
+            policy.set_relative_actions(relative, normalizer_stats(pre))
     elif cfg.policy.encoder_path:
         _require(
             cfg.output_dir, "--output_dir", "where to write the new checkpoint (with --policy.encoder_path)"
@@ -398,7 +404,7 @@ def run_bank(cfg: BankConfig) -> int:
             meta.stats[camera] = {**meta.stats.get(camera, {}), **stats}
         policy_cfg = ClassKnnConfig(
             encoder_path=cfg.policy.encoder_path, device=cfg.policy.device or "cpu", push_to_hub=False,
-            **spec.config_fields(),
+            relative_actions=bool(cfg.policy.relative_actions), **spec.config_fields(),
         )  # fmt: skip
         policy = make_policy(policy_cfg, ds_meta=meta)
         pre, post = make_pre_post_processors(policy_cfg, dataset_stats=meta.stats)

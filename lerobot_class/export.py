@@ -18,6 +18,7 @@ from .atomic import atomic_folder
 from .encoder_io import ENCODER_CONFIG, ENCODER_WEIGHTS, FORMAT_VERSION, EncoderSpec, check_encoder_folder
 from .hub import PIP_INSTALL, class_model_card, training_settings
 from .policies.class_knn.modeling_class_knn import ClassKnnPolicy
+from .policies.class_knn.processor_class_knn import normalizer_stats
 
 logger = logging.getLogger(__name__)
 
@@ -81,7 +82,7 @@ def _image_stats(policy: ClassKnnPolicy, policy_path: Path) -> dict[str, dict[st
         pretrained_path=str(policy_path),
         preprocessor_overrides={"device_processor": {"device": "cpu"}},
     )
-    stats = next(step.stats for step in pre.steps if getattr(step, "stats", None))
+    stats = normalizer_stats(pre)
     return {
         k: {n: np.asarray(stats[k][n], dtype=np.float64).tolist() for n in ("mean", "std")}
         for k in policy.config.image_features

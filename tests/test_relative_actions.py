@@ -56,3 +56,42 @@ def test_relative_actions_need_a_state_that_holds_the_actions(pusht_meta):
         ValueError, match=r"relative_actions .* first 2 dimensions of 'observation.state'.*has 0"
     ):
         ClassKnnPolicy(cfg, dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta)
+
+
+def test_bank_command_switches_the_chunk_mode_without_retraining(
+    trained, pusht_dataset, pusht_meta, tmp_path
+):
+    """`lerobot-class bank --policy.relative_actions=true` on an absolute checkpoint gives the bank and the acting
+    of the same weights built relative from the start (checked against literal chunks above); `=false` on that
+    checkpoint gives the absolute bank back."""
+    from lerobot_class.cli import main
+
+    *_, batch, _, _, ckpt = trained
+    repo_id, root = pusht_dataset
+    data = [f"--dataset.repo_id={repo_id}", f"--dataset.root={root}"]
+    original = ClassKnnPolicy.from_pretrained(ckpt).eval()
+    assert not original.config.relative_actions
+    rel_dir, abs_dir = tmp_path / "relative", tmp_path / "absolute"
+    assert main(["bank", f"--policy.path={ckpt}", "--policy.relative_actions=true", *data,
+                 f"--output_dir={rel_dir}"]) == 0  # fmt: skip
+    relative = ClassKnnPolicy.from_pretrained(rel_dir).eval()
+    assert relative.config.relative_actions
+
+    reference_cfg = ClassKnnPolicy.from_pretrained(ckpt).config
+    reference_cfg.relative_actions = True
+    reference = ClassKnnPolicy(reference_cfg, dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta).eval()
+    weights = {k: v for k, v in original.state_dict().items() if not k.startswith("bank")}
+    reference.load_state_dict(weights, strict=False)
+    reference.refresh_bank(progress=False)
+    torch.testing.assert_close(relative.state_to_action, reference.state_to_action)
+    torch.testing.assert_close(relative.bank_keys, original.bank_keys)  # the encoder did not move
+    torch.testing.assert_close(relative.bank_chunks, reference.bank_chunks)
+    assert not torch.allclose(relative.bank_chunks, original.bank_chunks, atol=1e-3)
+    torch.testing.assert_close(relative.predict_action_chunk(batch), reference.predict_action_chunk(batch))
+
+    assert main(["bank", f"--policy.path={rel_dir}", "--policy.relative_actions=false", *data,
+                 f"--output_dir={abs_dir}"]) == 0  # fmt: skip
+    absolute = ClassKnnPolicy.from_pretrained(abs_dir).eval()
+    assert not absolute.config.relative_actions and "state_to_action" not in absolute.state_dict()
+    torch.testing.assert_close(absolute.bank_chunks, original.bank_chunks)
+    torch.testing.assert_close(absolute.predict_action_chunk(batch), original.predict_action_chunk(batch))

@@ -120,16 +120,27 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self._tau_nn_base = config.tau_nn
         self.reset()
 
-    def _state_to_action_scale(self) -> Tensor:
+    def _state_to_action_scale(self, stats: dict[str, dict[str, Any]] | None = None) -> Tensor:
         """(A,) normalised-state -> normalised-action displacement factor (ones until stats are known)."""
-        cfg = self.config
-        if self._dataset_stats is None:
+        cfg, stats = self.config, stats if stats is not None else self._dataset_stats
+        if stats is None:
             return torch.ones(cfg.action_dim)  # a checkpoint being loaded: its saved buffer replaces this
         from ...bank import state_to_action_scale
 
-        return state_to_action_scale(
-            self._dataset_stats, cfg.normalization_mapping, cfg.state_dim, cfg.action_dim
-        )
+        return state_to_action_scale(stats, cfg.normalization_mapping, cfg.state_dim, cfg.action_dim)
+
+    def set_relative_actions(self, relative: bool, stats: dict[str, dict[str, Any]]) -> None:
+        """Switch the bank between absolute chunks and chunks relative to each frame's state, without
+        retraining: the chunk mode is an acting choice, the encoder is the same. `stats` are those the
+        preprocessor normalises with (a checkpoint's own). The bank is stale until `refresh_bank`."""
+        self.config.relative_actions = relative
+        self.config.validate_features()
+        if relative:
+            self.register_buffer("state_to_action", self._state_to_action_scale(stats).to(self.bank_chunks))
+        elif "state_to_action" in self._buffers:
+            del self._buffers["state_to_action"]
+        self.bank_built = torch.zeros((), dtype=torch.bool, device=self.bank_built.device)
+        self._bank_stale, self._index = True, None
 
     def state_anchor(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, 1, A) what `relative_actions` subtracts from a frame's chunk: its normalised state, in action units."""

@@ -23,3 +23,11 @@ def make_class_knn_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     return make_default_pre_post_processors(config, dataset_stats)
+
+
+def normalizer_stats(preprocessor: PolicyProcessorPipeline) -> dict[str, dict[str, Any]]:
+    """The statistics a (loaded) preprocessor normalises with: a checkpoint's own, whatever dataset it now reads."""
+    for step in preprocessor.steps:
+        if getattr(step, "stats", None):
+            return step.stats
+    raise ValueError("This preprocessor has no normalisation step with statistics.")
