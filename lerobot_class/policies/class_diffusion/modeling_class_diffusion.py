@@ -31,8 +31,9 @@ class ClassDiffusionPolicy(DiffusionPolicy):
     name = "class_diffusion"
 
     def __init__(self, config: ClassDiffusionConfig, **kwargs: Any):
-        if config.encoder_path and config.image_features:
-            _, spec, _ = read_encoder(config.encoder_path)
+        encoder = read_encoder(config.encoder_path) if config.encoder_path and config.image_features else None
+        if encoder is not None:  # its spec sets the image pipeline before DiffusionPolicy builds it
+            _, spec, _ = encoder
             if spec.resnet_stages != 4:
                 raise ValueError(
                     f"{config.encoder_path} is {spec.architecture()}: Diffusion Policy's RGB encoder is the whole "
@@ -46,18 +47,20 @@ class ClassDiffusionPolicy(DiffusionPolicy):
         if kwargs.get("dataset_meta") is not None:
             check_video_files(kwargs["dataset_meta"])  # a truncated video is named before training starts
         super().__init__(config, **kwargs)
-        if config.encoder_path and config.image_features:
-            self._load_class_encoder(config, getattr(kwargs.get("dataset_meta"), "stats", None))
+        if encoder is not None:
+            self._load_class_encoder(config, encoder, getattr(kwargs.get("dataset_meta"), "stats", None))
 
-    def _load_class_encoder(self, config: ClassDiffusionConfig, dataset_stats: dict | None = None) -> None:
-        """Copy the CLASS `rgb.backbone` / `rgb.pool` weights into every Diffusion RGB encoder."""
-        state, spec, meta = read_encoder(config.encoder_path)
+    def _load_class_encoder(
+        self, config: ClassDiffusionConfig, encoder: tuple, dataset_stats: dict | None = None
+    ) -> None:
+        """Copy the CLASS `rgb.backbone` / `rgb.pool` weights (`read_encoder`'s) into every Diffusion RGB encoder."""
+        state, spec, meta = encoder
         spec.check_inputs(_encoder_expectations(config), config.encoder_path)
         check_image_stats(meta, dataset_stats, config.encoder_path)
         rgb = {k.removeprefix("rgb."): v for k, v in state.items() if k.startswith("rgb.")}
         encoders = self.diffusion.rgb_encoder
-        for encoder in encoders if hasattr(encoders, "__iter__") else [encoders]:
-            missing, unexpected = encoder.load_state_dict(rgb, strict=False)
+        for rgb_encoder in encoders if hasattr(encoders, "__iter__") else [encoders]:
+            missing, unexpected = rgb_encoder.load_state_dict(rgb, strict=False)
             if unexpected or any(
                 not k.startswith(("out.", "resize", "center_crop", "maybe_random_crop")) for k in missing
             ):
