@@ -95,3 +95,15 @@ def test_bank_command_switches_the_chunk_mode_without_retraining(
     assert not absolute.config.relative_actions and "state_to_action" not in absolute.state_dict()
     torch.testing.assert_close(absolute.bank_chunks, original.bank_chunks)
     torch.testing.assert_close(absolute.predict_action_chunk(batch), original.predict_action_chunk(batch))
+
+    # A checkpoint made from the exported encoder takes the same flag (state factor from the dataset's stats).
+    from lerobot_class.export import export_encoder
+
+    encoder = export_encoder(ckpt, tmp_path / "encoder")
+    from_encoder = tmp_path / "from_encoder"
+    assert main(["bank", f"--policy.encoder_path={encoder}", "--policy.relative_actions=true", *data,
+                 f"--output_dir={from_encoder}"]) == 0  # fmt: skip
+    new = ClassKnnPolicy.from_pretrained(from_encoder).eval()
+    assert new.config.relative_actions
+    torch.testing.assert_close(new.state_to_action, reference.state_to_action)
+    torch.testing.assert_close(new.bank_chunks, reference.bank_chunks)
