@@ -15,7 +15,8 @@ Scales: `cpu-small` (a real number in under 30 minutes on 2 CPU cores: low-resol
 steps, 10 evaluation episodes), `cpu` (<= 90 minutes per task on 2 CPU cores: Aloha transfer-cube from 50
 demonstrations rendered flat (no shadows, no anti-aliasing) at 120x160, 3000 steps of a 2-stage trunk and
 tau_nn 0.0025 (the lowest held-out retrieval error; `--render=stock` for the stock look), Push-T from 206
-with 4000 steps at batch 128 and a 4096-frame memory of earlier frames in the loss (`pair_memory_size`);
+with 6000 steps of a 3-stage trunk at batch 128 and a 4096-frame memory of earlier frames in the loss
+(`pair_memory_size`);
 50 evaluation episodes for the final checkpoint, Diffusion Policy trained for the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
 GPU: 50 evaluation episodes, 3 seeds, all tasks). `--tiny` is a smoke configuration for tests. Writes
 `results.csv`, `results.md` and `success_vs_step.png` into `--out-dir`.
@@ -124,9 +125,9 @@ SCALES = {
         image={"aloha": [72, 96], "pusht": [64, 64]}, keypoints=32, dp_down_dims=[64, 128, 256],
         dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False, render={"aloha": FLAT_RENDER},
         knn_args={"aloha": ("--policy.use_state_in_keys=false", "--policy.resnet_stages=2"),
-                  "pusht": ("--policy.pair_memory_size=4096",)}, k_nn={"pusht": 1},
+                  "pusht": ("--policy.pair_memory_size=4096", "--policy.resnet_stages=3")}, k_nn={"pusht": 1},
         tau_nn={"aloha": 0.0025}, curve_eval_episodes=10, dp_equal_time=True,
-        family_overrides={"aloha": {"steps": 3000, "evals": 1}, "pusht": {"steps": 4000, "batch_size": 128}},
+        family_overrides={"aloha": {"steps": 3000, "evals": 1}, "pusht": {"steps": 6000, "batch_size": 128}},
     ),
     "gpu-full": Scale(
         tasks=tuple(TASKS), methods=ALL_METHODS, seeds=(0, 1, 2),

@@ -62,10 +62,10 @@ def test_success_flags_reach_recording_training_and_eval():
     stock = scale_of("--render=stock")
     assert not any("shadow" in f or "multisamples" in f for f in success.env_flags("aloha", stock))
     pusht = success.scale_from_args(success.build_parser().parse_args(["--scale=cpu"])).for_family("pusht")
-    assert (pusht.steps, pusht.evals, pusht.batch_size) == (4000, 2, 128)  # Push-T's own, evals the scale's
-    assert "--policy.pair_memory_size=4096" in success.train_args(
-        "class_knn", "pusht", pusht, 0, "local/x", Path("x"), Path("run"), None, "null"
-    )
+    assert (pusht.steps, pusht.evals, pusht.batch_size) == (6000, 2, 128)  # Push-T's own, evals the scale's
+    for method in ("class_knn", "knn_random"):  # the untrained baseline acts with the same trunk
+        train = success.train_args(method, "pusht", pusht, 0, "local/x", Path("x"), Path("run"), None, "null")
+        assert {"--policy.pair_memory_size=4096", "--policy.resnet_stages=3"} <= set(train), method
     scale = scale_of("--knn-flag=--policy.resnet_stages=3")
     for method in ("class_knn", "knn_random"):
         train = success.train_args(method, "aloha", scale, 0, "local/x", Path("x"), Path("run"), None, "null")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -77,7 +79,7 @@ def test_bank_command_switches_the_chunk_mode_without_retraining(
     relative = ClassKnnPolicy.from_pretrained(rel_dir).eval()
     assert relative.config.relative_actions
 
-    reference_cfg = ClassKnnPolicy.from_pretrained(ckpt).config
+    reference_cfg = copy.deepcopy(original.config)
     reference_cfg.relative_actions = True
     reference = ClassKnnPolicy(reference_cfg, dataset_stats=pusht_meta.stats, dataset_meta=pusht_meta).eval()
     weights = {k: v for k, v in original.state_dict().items() if not k.startswith("bank")}
