@@ -137,7 +137,7 @@ SCALES = {
     ),
     "tiny": Scale(
         tasks=("pusht",), methods=("class_knn", "knn_random", "class_dp", "oracle"), seeds=(0,), episodes={"pusht": 2},
-        steps=2, dp_steps=2, evals=1, eval_episodes=1, batch_size=8, image=[32, 32], keypoints=8,
+        steps=2, dp_steps=2, evals=1, eval_episodes=1, batch_size=8, image=[48, 48], keypoints=8,
         dp_down_dims=[16, 32, 64], dp_inference_steps=2, max_episode_steps={"pusht": 8}, driver="random",
     ),
 }  # fmt: skip

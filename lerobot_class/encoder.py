@@ -223,6 +223,14 @@ class RgbEncoder(nn.Module):
         )
         c = config.image_shape[0]
         feature_map_shape = get_output_shape(self.backbone, (1, c, *config.crop_hw))[1:]
+        if tuple(feature_map_shape[-2:]) == (1, 1):
+            # A softmax over one location puts every keypoint at the same place for every image: the features
+            # would be a constant, the loss would have no gradient and the kNN would retrieve at random.
+            raise ValueError(
+                f"The {config.crop_hw[0]}x{config.crop_hw[1]} crop leaves the {config.resnet_stages}-stage "
+                "ResNet trunk a 1x1 feature map, so the spatial-softmax keypoints are the same for every image. "
+                "Use a larger --policy.resize_shape (or --policy.crop_shape), or fewer --policy.resnet_stages."
+            )
         self.pool = SpatialSoftmax(feature_map_shape, num_kp=config.spatial_softmax_num_keypoints)
         # NHWC input: oneDNN and tensor cores then run NHWC convolutions. The weights stay contiguous, so every
         # optimizer's state (momentum buffers follow the weights' layout) can be saved to safetensors.

@@ -188,8 +188,8 @@ def test_online_pair_mode_trains(pusht_dataset, tmp_path):
     cache_dir = tmp_path / "pair_cache"
     in_root = sorted((root / "class_pairs").glob("*")) if (root / "class_pairs").exists() else []
     ckpt, proc = train(repo_id, root, out, "--policy.pair_mode=online", "--policy.online_sample_size=64",
-                       "--policy.resize_shape=[32,32]", "--log_freq=1", f"--policy.pair_cache_dir={cache_dir}",
-                       with_output=True)  # fmt: skip
+                       "--policy.resize_shape=[32,32]", "--policy.resnet_stages=2", "--log_freq=1",
+                       f"--policy.pair_cache_dir={cache_dir}", with_output=True)  # fmt: skip
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["pair_mode"] == "online" and cfg["pair_cache_dir"] == str(cache_dir)
     # No cache file: neither in the configured cache folder nor in the dataset's own.
@@ -218,7 +218,7 @@ def test_lerobot_train_on_two_processes(pusht_dataset, pusht_meta, tmp_path):
         "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null", "--policy.device=cpu",
         "--batch_size=8", "--steps=2", "--save_freq=2", "--num_workers=0", f"--output_dir={out}",
         "--policy.pair_quantile=0.05", "--policy.k_nn=4", "--policy.spatial_softmax_num_keypoints=8",
-        "--policy.resize_shape=[32,32]", f"--policy.pair_cache_dir={cache_dir}",
+        "--policy.resize_shape=[32,32]", "--policy.resnet_stages=2", f"--policy.pair_cache_dir={cache_dir}",
         "--policy.tau_nn_from_heldout=true",
     ])  # fmt: skip
     assert "Effective batch size: 8 x 2 = 16" in proc.stdout + proc.stderr  # two ranks trained

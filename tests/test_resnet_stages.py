@@ -42,6 +42,18 @@ def test_stage_count_is_validated(pusht_meta):
         tiny_config(pusht_meta, resnet_stages=5)
 
 
+def test_a_crop_that_leaves_a_one_pixel_map_is_named(pusht_meta):
+    """At 32x32 (a 29x29 crop) the whole trunk ends on a 1x1 map: every image would get the same keypoints."""
+    with pytest.raises(ValueError, match=r"29x29 crop leaves the 4-stage ResNet trunk a 1x1 feature map.*"
+                       r"--policy.resize_shape.*--policy.resnet_stages"):  # fmt: skip
+        RgbEncoder(tiny_config(pusht_meta, resize_shape=(32, 32)))
+    # The fixes it names both work: fewer stages at that size, or the whole trunk on a larger image.
+    for cfg in (tiny_config(pusht_meta, resize_shape=(32, 32), resnet_stages=3), tiny_config(pusht_meta)):
+        rgb = RgbEncoder(cfg).eval()
+        keypoints = rgb(torch.rand(4, 3, *cfg.crop_hw))
+        assert keypoints.shape == (4, 2 * 8) and keypoints.std(dim=0).max() > 0  # they differ per image
+
+
 def test_spec_carries_the_stage_count_and_old_specs_mean_four(pusht_meta):
     spec = EncoderSpec.of(tiny_config(pusht_meta, resnet_stages=3))
     assert EncoderSpec.from_json(json.loads(json.dumps(spec.to_json()))) == spec
