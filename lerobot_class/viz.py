@@ -117,6 +117,12 @@ def plot_positive_pairs(
 def _tsne(x: np.ndarray, seed: int) -> np.ndarray:
     from sklearn.manifold import TSNE
 
+    if not np.isfinite(x).all() or np.ptp(x, axis=0).max() == 0:
+        # scikit-learn's Barnes-Hut t-SNE crashes the process (not an exception) on all-equal points.
+        raise ValueError(
+            "t-SNE needs finite, distinct embeddings; these are all equal or not finite (an encoder whose "
+            "feature map is 1x1 gives every image the same keypoints)."
+        )
     perplexity = float(min(30.0, max(2.0, (len(x) - 1) / 3)))
     return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x)
 

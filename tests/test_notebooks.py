@@ -60,6 +60,9 @@ def test_latent_trajectories():
     assert len(viz.plot_latent_trajectories({"only": emb["CLASS"]}, episode).axes) == 1
     with pytest.raises(ValueError):
         viz.plot_latent_trajectories({"bad": emb["CLASS"][:10]}, episode)
+    # All-equal features (a 1x1 feature map) would crash scikit-learn's t-SNE: a clear error instead.
+    with pytest.raises(ValueError, match="all equal or not finite"):
+        viz.plot_latent_trajectories({"constant": np.ones((60, 8))}, episode)
 
 
 def test_nearest_neighbors():
