@@ -651,6 +651,7 @@ def _open_writer(repo_id: str, root: Path):
     """
     import datasets
     import pyarrow.parquet as pq
+    from datasets.fingerprint import generate_random_fingerprint
     from datasets.table import InMemoryTable
     from lerobot.datasets import LeRobotDataset, dataset_metadata
 
@@ -658,8 +659,11 @@ def _open_writer(repo_id: str, root: Path):
 
     def last_file_only(local_dir: Path):
         files = sorted((Path(local_dir) / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-        episodes = datasets.Dataset(InMemoryTable(pq.read_table(files[-1])))  # no Arrow cache files written
-        return episodes.select_columns([c for c in episodes.column_names if not c.startswith("stats/")])
+        table = pq.read_table(files[-1])
+        table = table.select([c for c in table.column_names if not c.startswith("stats/")])
+        # In memory (no Arrow cache files written), and a fingerprint given: `datasets` would otherwise hash
+        # the table with dill on every open, ~0.2 s an episode (a quarter of a FetchPush recording).
+        return datasets.Dataset(InMemoryTable(table), fingerprint=generate_random_fingerprint())
 
     if full is None:  # another LeRobot layout: the plain (slower) resume
         return LeRobotDataset.resume(repo_id, root=root, video_backend="pyav")
