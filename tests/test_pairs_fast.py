@@ -14,7 +14,14 @@ import pytest
 import torch
 from aeon.distances import dtw_pairwise_distance
 
-from lerobot_class.pairs import action_windows, find_positive_pairs, num_positives, numba_dtw, planning
+from lerobot_class.pairs import (
+    action_windows,
+    find_positive_pairs,
+    num_positives,
+    numba_dtw,
+    planning,
+    smallest,
+)
 from lerobot_class.pairs.approximate import approximate_positive_pairs, pair_recall
 from lerobot_class.pairs.kernels import _paired_dtw
 from lerobot_class.pairs.numba_dtw import numba_positive_pairs
@@ -89,9 +96,11 @@ def test_numba_matches_aeon(n, dim, horizon, quantile, sample_size) -> None:
     )
 
 
-def test_numba_ties_padding_and_scale() -> None:
+@pytest.mark.parametrize("numpy_up_to", [0, smallest.NUMPY_CANDIDATES], ids=["numba-select", "numpy-select"])
+def test_numba_ties_padding_and_scale(numpy_up_to, monkeypatch) -> None:
     """Exact ties everywhere: actions on a 0.5 grid (all arithmetic exact), constant and duplicated episodes,
-    episodes shorter than the horizon; plus a per-dimension scale."""
+    episodes shorter than the horizon; plus a per-dimension scale. Both selection paths."""
+    monkeypatch.setattr(smallest, "NUMPY_CANDIDATES", numpy_up_to)
     rng = np.random.default_rng(7)
     parts = [np.round(np.cumsum(rng.integers(-1, 2, size=(40, 2)), axis=0) * 0.5, 1)]
     parts.append(np.full((25, 2), 1.5))  # constant actions
@@ -109,6 +118,28 @@ def test_numba_ties_padding_and_scale() -> None:
             assert len(np.unique(ref.distance)) < len(ref) // 2  # the selection really cuts through ties
             assert_same(ref, numba_positive_pairs(w, m, sample_size=300))
             assert_same(ref, numba_positive_pairs(w, m, sample_size=10**6))
+
+
+def test_both_selections_equal_a_literal_sort() -> None:
+    """select_smallest's numpy and numba paths against sorted() of (d, i, j) tuples, ties cut at the m-th."""
+    rng = np.random.default_rng(5)
+    n, size, m = 60, 1500, 400
+    d = rng.integers(0, 40, size).astype(np.float64) * 0.25  # many exact ties, one straddling rank m
+    k = rng.choice(n * (n - 1) // 2, size, replace=False)
+    i, j = planning.pair_from_index(k, n)
+    literal = sorted(zip(d.tolist(), i.tolist(), j.tolist(), strict=True))[:m]
+    dist = np.array([t[0] for t in literal])
+    weight = 1.0 - np.array([np.sum(dist <= x) for x in dist]) / m  # 1 - empirical CDF of the kept distances
+    saved = smallest.NUMPY_CANDIDATES
+    for numpy_up_to in (0, saved):
+        smallest.NUMPY_CANDIDATES = numpy_up_to
+        try:
+            got = smallest.select_smallest(d, i, j, m, n)
+        finally:
+            smallest.NUMPY_CANDIDATES = saved
+        assert [(a, b, c) for a, b, c in zip(got.distance, got.i, got.j, strict=True)] == literal
+        np.testing.assert_array_equal(got.weight, weight)
+        assert got.threshold == literal[-1][0]
 
 
 def test_numba_without_shared_frames() -> None:

@@ -11,7 +11,12 @@ import numpy as np
 
 from .kernels import _paired_dtw, _paired_l2
 
-SAMPLE_PAIRS = 200_000  # pairs sampled to plan the threshold (fewer for small N, see `default_sample_size`)
+SAMPLE_PAIRS = (
+    200_000  # pairs sampled to plan the threshold (all pairs for small N, see `default_sample_size`)
+)
+# Up to this many pairs (N <= 2829) the plan's sample is every pair, so no tile pass runs: its kernels take
+# ~40 s to compile on a first build (2 CPU cores), while every pair of 2.5k windows takes ~1 s to compute.
+EXHAUSTIVE_PAIRS = 4_000_000
 SAMPLE_Z = 5.0  # safety margin of the planned rank, in binomial standard deviations
 
 
@@ -73,8 +78,9 @@ class ThresholdPlan:
         self.m = m
         self.exhaustive = exhaustive
         size = len(i)
-        if exhaustive:
-            d = _paired_dtw(w, self._lo, self._hi, i, j, np.inf)
+        if exhaustive:  # the m-th smallest squared L2 bounds the m-th smallest DTW: abandon pairs above it
+            cap = float(np.partition(_paired_l2(w, i, j), m - 1)[m - 1]) * (1.0 + 1e-9)
+            d = _paired_dtw(w, self._lo, self._hi, i, j, cap)
             self.sample: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (d, i, j)
             self.rank = m
             self.first = float(np.partition(d, m - 1)[m - 1])
@@ -115,8 +121,9 @@ def sample_pairs(n: int, size: int, seed: int) -> tuple[np.ndarray, np.ndarray, 
 
 
 def default_sample_size(n: int) -> int:
-    """Pairs sampled for the plan: SAMPLE_PAIRS, but at most ~5% of all pairs (floor 20k) for small N."""
-    return min(SAMPLE_PAIRS, max(20_000, total_pairs(n) // 20))
+    """Pairs sampled for the plan: all of them up to EXHAUSTIVE_PAIRS, else SAMPLE_PAIRS."""
+    total = total_pairs(n)
+    return total if total <= EXHAUSTIVE_PAIRS else SAMPLE_PAIRS
 
 
 def plan(windows: np.ndarray, m: int, seed: int = 0, sample_size: int | None = None) -> ThresholdPlan:

@@ -106,16 +106,26 @@ def _split_and_weigh(key: np.ndarray, d: np.ndarray, n: int):
     return out_i, out_j, w
 
 
+# Up to this many candidates numpy selects in well under a second; the numba kernels, which pay off on tens of
+# millions, take ~18 s to compile on a first build (2 CPU cores).
+NUMPY_CANDIDATES = 4_000_000
+
+
 def select_smallest(d: np.ndarray, i: np.ndarray, j: np.ndarray, m: int, n_frames: int) -> PositivePairs:
     """The m smallest (d, i, j) triples, sorted by (d, i, j); equal to TopPairs' result on the same input.
 
-    Partition, then a bucketed sort of (d, i * N + j) (np.lexsort on three keys would take ~10 s on 10 M
-    pairs).
+    Partition, then a sort of (d, i * N + j): np.lexsort up to NUMPY_CANDIDATES, a bucketed numba sort beyond
+    (np.lexsort on three keys would take ~10 s on 10 M pairs).
     """
     if len(d) < m:
         raise RuntimeError(f"Only {len(d)} of the {m} required pairs were collected.")
     d = np.ascontiguousarray(d, dtype=np.float64)
     kth = float(np.partition(d, m - 1)[m - 1]) if len(d) > m else math.inf
+    if len(d) <= NUMPY_CANDIDATES:
+        out_i, out_j, d, weight = _select_numpy(d, np.asarray(i), np.asarray(j), m, n_frames, kth)
+        return PositivePairs(
+            i=out_i, j=out_j, distance=d, weight=weight, threshold=float(d[-1]), n_frames=n_frames
+        )
     d, key = _compact(d, np.ascontiguousarray(i), np.ascontiguousarray(j), n_frames, kth)
     d, key = _sort_pairs(d, key)  # by (d, i, j); only ties at kth can make it longer than m
     if len(d) > m:
@@ -124,3 +134,14 @@ def select_smallest(d: np.ndarray, i: np.ndarray, j: np.ndarray, m: int, n_frame
     return PositivePairs(
         i=out_i, j=out_j, distance=d, weight=weight, threshold=float(d[-1]), n_frames=n_frames
     )
+
+
+def _select_numpy(d: np.ndarray, i: np.ndarray, j: np.ndarray, m: int, n: int, kth: float):
+    """`select_smallest`'s numba steps (compact, sort by (d, i * n + j), split and weigh) in numpy."""
+    keep = d <= kth
+    d = d[keep]
+    key = i[keep].astype(np.int64) * n + j[keep].astype(np.int64)
+    order = np.lexsort((key, d))[:m]
+    d, key = d[order], key[order]
+    weight = 1.0 - np.searchsorted(d, d, side="right") / len(d)  # 1 - F(d), F right-continuous
+    return key // n, key % n, d, weight
