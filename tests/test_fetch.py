@@ -83,6 +83,21 @@ def test_dyn_cam_moves_pixels_not_physics(env, dyn_env):
     np.testing.assert_array_equal(again["pixels"], dyn_obs[0]["pixels"])
 
 
+def test_render_is_the_current_state_frame(env, dyn_env):
+    """render() (lerobot-eval's video) returns the observed frame without rendering again, and it is the frame a
+    fresh render of the current state gives, after reset and after steps, with a fixed or moving camera."""
+    for e in (env, dyn_env):
+        obs, _ = e.reset(seed=5)
+        for _ in range(3):
+            frame = e.render()
+            np.testing.assert_array_equal(frame, obs["pixels"])
+            np.testing.assert_array_equal(frame, e._render_scene())
+            frame[:] = 0  # a caller's edit does not reach the next call
+            np.testing.assert_array_equal(e.render(), obs["pixels"])
+            obs, *_ = e.step(e.action_space.sample())
+        assert not np.array_equal(e.render(), frame)
+
+
 def test_gym_and_recorder_registration(dyn_env):
     fetch.register_fetch_envs()
     fetch.register_fetch_envs()  # idempotent

@@ -132,6 +132,7 @@ class FetchImageEnv(gym.Wrapper):
         self.image_size = image_size
         raw = env.unwrapped
         self._renderer = mujoco.Renderer(raw.model, height=image_size, width=image_size)
+        self._last_frame: np.ndarray | None = None  # the frame of the current state, once rendered
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.dyn_cam = DynamicCamera() if variant == "dyn_cam" else None
@@ -165,6 +166,13 @@ class FetchImageEnv(gym.Wrapper):
         self._camera.elevation = params["elevation"]
 
     def render(self) -> np.ndarray:
+        """The camera frame of the current state: the last observation's, which lerobot-eval's video asks for
+        again after every step (a second render would cost ~10 ms a step on a CPU)."""
+        if self._last_frame is None:
+            self._last_frame = self._render_scene()
+        return self._last_frame.copy()
+
+    def _render_scene(self) -> np.ndarray:
         raw = self.env.unwrapped
         raw._render_callback()  # moves the goal site onto the goal (a visual-only site; mj_forward only)
         self._renderer.update_scene(raw.data, camera=self._camera)
@@ -173,7 +181,8 @@ class FetchImageEnv(gym.Wrapper):
     def _observation(self, raw_obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         state = raw_obs["observation"]
         agent_pos = np.concatenate([state[0:3], state[9:11]]).astype(np.float32)
-        return {"pixels": self.render(), "agent_pos": agent_pos}
+        self._last_frame = self._render_scene()
+        return {"pixels": self._last_frame.copy(), "agent_pos": agent_pos}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         raw_obs, info = self.env.reset(seed=seed, options=options)
