@@ -120,7 +120,7 @@ def test_numba_ties_padding_and_scale(numpy_up_to, monkeypatch) -> None:
             assert_same(ref, numba_positive_pairs(w, m, sample_size=10**6))
 
 
-def test_both_selections_equal_a_literal_sort() -> None:
+def test_both_selections_equal_a_literal_sort(monkeypatch) -> None:
     """select_smallest's numpy and numba paths against sorted() of (d, i, j) tuples, ties cut at the m-th."""
     rng = np.random.default_rng(5)
     n, size, m = 60, 1500, 400
@@ -130,13 +130,9 @@ def test_both_selections_equal_a_literal_sort() -> None:
     literal = sorted(zip(d.tolist(), i.tolist(), j.tolist(), strict=True))[:m]
     dist = np.array([t[0] for t in literal])
     weight = 1.0 - np.array([np.sum(dist <= x) for x in dist]) / m  # 1 - empirical CDF of the kept distances
-    saved = smallest.NUMPY_CANDIDATES
-    for numpy_up_to in (0, saved):
-        smallest.NUMPY_CANDIDATES = numpy_up_to
-        try:
-            got = smallest.select_smallest(d, i, j, m, n)
-        finally:
-            smallest.NUMPY_CANDIDATES = saved
+    for numpy_up_to in (0, smallest.NUMPY_CANDIDATES):
+        monkeypatch.setattr(smallest, "NUMPY_CANDIDATES", numpy_up_to)
+        got = smallest.select_smallest(d, i, j, m, n)
         assert [(a, b, c) for a, b, c in zip(got.distance, got.i, got.j, strict=True)] == literal
         np.testing.assert_array_equal(got.weight, weight)
         assert got.threshold == literal[-1][0]

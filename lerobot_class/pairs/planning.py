@@ -11,9 +11,8 @@ import numpy as np
 
 from .kernels import _paired_dtw, _paired_l2
 
-SAMPLE_PAIRS = (
-    200_000  # pairs sampled to plan the threshold (all pairs for small N, see `default_sample_size`)
-)
+# Pairs sampled to plan the threshold (all pairs for small N, see `default_sample_size`).
+SAMPLE_PAIRS = 200_000
 # Up to this many pairs (N <= 2829) the plan's sample is every pair, so no tile pass runs: its kernels take
 # ~40 s to compile on a first build (2 CPU cores), while every pair of 2.5k windows takes ~1 s to compute.
 EXHAUSTIVE_PAIRS = 4_000_000
