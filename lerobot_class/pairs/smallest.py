@@ -123,14 +123,12 @@ def select_smallest(d: np.ndarray, i: np.ndarray, j: np.ndarray, m: int, n_frame
     kth = float(np.partition(d, m - 1)[m - 1]) if len(d) > m else math.inf
     if len(d) <= NUMPY_CANDIDATES:
         out_i, out_j, d, weight = _select_numpy(d, np.asarray(i), np.asarray(j), m, n_frames, kth)
-        return PositivePairs(
-            i=out_i, j=out_j, distance=d, weight=weight, threshold=float(d[-1]), n_frames=n_frames
-        )
-    d, key = _compact(d, np.ascontiguousarray(i), np.ascontiguousarray(j), n_frames, kth)
-    d, key = _sort_pairs(d, key)  # by (d, i, j); only ties at kth can make it longer than m
-    if len(d) > m:
-        d, key = d[:m].copy(), key[:m].copy()
-    out_i, out_j, weight = _split_and_weigh(key, d, n_frames)
+    else:
+        d, key = _compact(d, np.ascontiguousarray(i), np.ascontiguousarray(j), n_frames, kth)
+        d, key = _sort_pairs(d, key)  # by (d, i, j); only ties at kth can make it longer than m
+        if len(d) > m:
+            d, key = d[:m].copy(), key[:m].copy()
+        out_i, out_j, weight = _split_and_weigh(key, d, n_frames)
     return PositivePairs(
         i=out_i, j=out_j, distance=d, weight=weight, threshold=float(d[-1]), n_frames=n_frames
     )
