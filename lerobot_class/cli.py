@@ -70,8 +70,8 @@ class RecordConfig:
     # Shadow map size of aloha_transfer_cube's render (0: no shadows; default: scaled with the image). With
     # multisamples 0 it renders ~4x faster on a CPU, a flatter image; evaluate with the same env flag.
     shadow_size: int | None = None
-    # Anti-aliasing samples of aloha_transfer_cube's render (0: none; default: the stock 4); evaluate with the
-    # same env flag.
+    # Anti-aliasing samples of aloha_transfer_cube's or fetch_push's render (0: none; default: the stock 4);
+    # evaluate with the same env flag.
     multisamples: int | None = None
     # Push the finished dataset (with its card) to the Hub as dataset.repo_id.
     push_to_hub: bool = False

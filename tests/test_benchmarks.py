@@ -125,6 +125,7 @@ def test_success_benchmark_tiny(tmp_path):
     "script,expected",
     [
         ("bank_build.py", ["| in-memory gather |", "Both banks are equal"]),
+        ("fetch_render.py", ["| no anti-aliasing (multisamples=0) |", "states identical step for step"]),
         ("first_build.py", ["same pairs: True", "| before |", "| now |"]),
         ("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]),
         ("pair_cache.py", ["speed-up", "recall"]),

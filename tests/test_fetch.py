@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -122,3 +123,68 @@ def test_gym_and_recorder_registration(dyn_env):
     spec = get_task("fetch_push", "dyn_cam")
     assert spec.max_steps == fetch.MAX_STEPS
     assert spec.features == FEATURES
+
+
+def _red_mask(img: np.ndarray) -> np.ndarray:
+    """The red goal site and block: red well above green and blue."""
+    r, g, b = (img[..., c].astype(int) for c in range(3))
+    return (r > 120) & (r > g + 60) & (r > b + 60)
+
+
+def test_no_antialiasing_changes_pixels_not_physics(env):
+    """multisamples=0 (the quickstart's fast frames): the same physics and scene, harder edges."""
+    flat = fetch.make_fetch_env(multisamples=0)
+    try:
+        assert (env.multisamples, flat.multisamples) == (4, 0)
+        assert flat.unwrapped.model.vis.quality.offsamples == 0
+        obs, actions, _ = _rollout(env, seed=6, steps=15)
+        flat_obs, _, _ = _rollout(flat, seed=6, actions=actions)
+        for a, b in zip(obs, flat_obs, strict=True):
+            np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
+            assert a["pixels"].shape == b["pixels"].shape
+            assert not np.array_equal(a["pixels"], b["pixels"])  # the setting reaches the renderer
+            assert np.abs(a["pixels"].astype(int) - b["pixels"]).mean() < 6.0  # the same scene
+            np.testing.assert_allclose(  # the block and goal where they were, under either renderer
+                np.argwhere(_red_mask(b["pixels"])).mean(axis=0),
+                np.argwhere(_red_mask(a["pixels"])).mean(axis=0),
+                atol=1.0,
+            )
+    finally:
+        flat.close()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="multisamples must be an int >= 0"):
+            fetch.make_fetch_env(multisamples=bad)
+
+
+def test_no_antialiasing_reaches_recorder_and_eval_env(tmp_path):
+    """`record(render={"multisamples": 0})` stores the frames `--env.type=fetch_push --env.multisamples=0`
+    renders, its sidecar says so, and a resume with the default renderer is refused."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.envs.factory import make_env
+
+    import lerobot_class.envs.configs  # noqa: F401  (registers the env types)
+    from lerobot_class.demos.record import SIDECAR, record
+
+    flat = {"multisamples": 0}
+    root, repo_id = tmp_path / "fetch_flat", "local/fetch_flat"
+    kw = dict(root=root, repo_id=repo_id, driver="random", max_steps=2, progress=False, video=False)
+    record("fetch_push", num_episodes=1, render=flat, **kw)
+    assert json.loads((root / SIDECAR).read_text())["render"] == flat
+    with pytest.raises(FileExistsError, match="render"):
+        record("fetch_push", num_episodes=2, **kw)
+    recorded = LeRobotDataset(repo_id, root=root)[0]["observation.image"]  # (3, H, W) in [0, 1]
+    recorded = (recorded.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+
+    cfg = EnvConfig.get_choice_class("fetch_push")(**flat)
+    assert cfg.gym_kwargs["multisamples"] == 0
+    assert "multisamples" not in EnvConfig.get_choice_class("fetch_push")().gym_kwargs
+    vec = next(iter(next(iter(make_env(cfg, n_envs=1).values())).values()))
+    eval_frame = vec.reset(seed=[0])[0]["pixels"][0]  # the recorder's first seed is 0 too
+    vec.close()
+    np.testing.assert_array_equal(eval_frame, recorded)
+    stock = fetch.make_fetch_env()
+    assert not np.array_equal(stock.reset(seed=0)[0]["pixels"], recorded)
+    stock.close()
+    with pytest.raises(ValueError, match="takes no render setting"):
+        record("fetch_push", num_episodes=1, render={"shadow_size": 0}, **{**kw, "root": tmp_path / "b"})

@@ -326,10 +326,10 @@ class FetchPushExpertDriver(Driver):
         return self.expert.act(env)
 
 
-def _make_fetch(variant: str | None) -> gym.Env:
+def _make_fetch(variant: str | None, **render: int) -> gym.Env:
     from ..envs.fetch import make_fetch_env  # noqa: PLC0415 (gymnasium-robotics loads only when used)
 
-    return make_fetch_env(variant=variant)
+    return make_fetch_env(variant=variant, **render)
 
 
 FETCH_PUSH = TaskSpec(
@@ -342,6 +342,7 @@ FETCH_PUSH = TaskSpec(
     make_env=_make_fetch,
     to_frame=fetch_frame,
     expert=FetchPushExpertDriver,
+    render_options=("multisamples",),
 )
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (PUSHT, ALOHA_TRANSFER_CUBE, FETCH_PUSH)}
@@ -453,7 +454,8 @@ def record(
     `image_size` (height, width) renders the task's camera directly at that size (Aloha: e.g. (120, 160)
     for CPU experiments, same physics); None keeps the task's default. A resume must use the same size.
     `render` sets render-only env options (Aloha: {"shadow_size": 0, "multisamples": 0} renders ~4x faster
-    on a CPU, a flatter image); evaluate with the same (`--env.shadow_size=0 --env.multisamples=0`).
+    on a CPU, a flatter image; Fetch: {"multisamples": 0}, ~2x); evaluate with the same
+    (`--env.shadow_size=0 --env.multisamples=0`).
 
     Each episode is durable before it is counted, so the same call after a crash or a kill resumes: it keeps
     every finished episode, drops the torn remains of the one in flight and records it again (same seed).

@@ -11,6 +11,7 @@
 Both Aloha types render `top` directly at `--env.observation_height` x `--env.observation_width`
 (default 480x640, e.g. 120x160 for CPU runs) and their policy features follow that size;
 `--env.shadow_size=0 --env.multisamples=0` drop shadows and anti-aliasing (~4x faster on a CPU).
+`fetch_push` takes `--env.multisamples=0` too (no anti-aliasing: ~2x faster frames on a CPU).
 """
 
 from __future__ import annotations
@@ -132,13 +133,18 @@ class FetchPushEnv(_ProjectEnv, EnvConfig):
         default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "pixels": OBS_IMAGE}
     )
 
+    # Anti-aliasing samples of the camera (None: MuJoCo's 4; 0: none, ~2x faster on a CPU): a render-only
+    # setting, so evaluate with the one the data was recorded with (`record --multisamples`).
+    multisamples: int | None = None
+
     @staticmethod
     def gym_ids() -> dict[str, str]:
         return {"FetchPush-v4": "lerobot_class/FetchPushImage-v0"}
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"max_episode_steps": self.episode_length}
+        render = {} if self.multisamples is None else {"multisamples": self.multisamples}
+        return {"max_episode_steps": self.episode_length, **render}
 
 
 @EnvConfig.register_subclass("fetch_push_dyn_cam")

@@ -14,6 +14,7 @@ Task: `FetchPush-v4` (block gripper, 4-D action = end-effector delta xyz + gripp
 from __future__ import annotations
 
 import logging
+import numbers
 from typing import Any
 
 import gymnasium as gym
@@ -121,16 +122,34 @@ class FetchImageEnv(gym.Wrapper):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FPS}
 
-    def __init__(self, env: gym.Env, variant: str | None = None, image_size: int = IMAGE_SIZE):
+    def __init__(
+        self,
+        env: gym.Env,
+        variant: str | None = None,
+        image_size: int = IMAGE_SIZE,
+        multisamples: int | None = None,
+    ):
         super().__init__(env)
         if variant not in (None, "dyn_cam"):
             raise ValueError(f"Unknown Fetch variant {variant!r}; valid: [None, 'dyn_cam'].")
+        if multisamples is not None and (
+            isinstance(multisamples, bool)
+            or not isinstance(multisamples, numbers.Integral)
+            or multisamples < 0
+        ):
+            raise ValueError(
+                f"multisamples must be an int >= 0 or None (0: no anti-aliasing; None: MuJoCo's 4), "
+                f"got {multisamples!r}"
+            )
         import mujoco
 
         self._mujoco = mujoco
         self.variant = variant
         self.image_size = image_size
         raw = env.unwrapped
+        if multisamples is not None:  # read when the renderer's GL context is made, just below
+            raw.model.vis.quality.offsamples = int(multisamples)
+        self.multisamples = int(raw.model.vis.quality.offsamples)
         self._renderer = mujoco.Renderer(raw.model, height=image_size, width=image_size)
         self._last_frame: np.ndarray | None = None  # the frame of the current state, once rendered
         self._camera = mujoco.MjvCamera()
@@ -210,10 +229,17 @@ def make_fetch_env(
     image_size: int = IMAGE_SIZE,
     seed: int | None = None,
     max_episode_steps: int = MAX_STEPS,
+    multisamples: int | None = None,
 ) -> FetchImageEnv:
-    """The Fetch task as a LeRobot-style image env (optionally reset once with `seed`)."""
+    """The Fetch task as a LeRobot-style image env (optionally reset once with `seed`).
+
+    `multisamples` is the camera's anti-aliasing (None: MuJoCo's 4 samples; 0: none, which halves a frame's
+    cost on software rendering for a harder-edged image): a render-only setting, so evaluate with the one the
+    data was recorded with."""
     import_robotics()
-    env = FetchImageEnv(gym.make(task, max_episode_steps=max_episode_steps), variant, image_size)
+    env = FetchImageEnv(
+        gym.make(task, max_episode_steps=max_episode_steps), variant, image_size, multisamples
+    )
     if seed is not None:
         env.reset(seed=seed)
     return env
