@@ -5,7 +5,8 @@ is the one where a CLASS kNN policy succeeds within minutes of CPU (see the READ
 Push-T, retrieval over perfect state keys imitates our expert only with chunks relative to the agent; with the
 absolute chunks a class_knn bank holds it reaches 36 %).
 Beside CLASS, the same kNN over the untrained encoder (`knn_random`: one step at learning rate 0) shows
-what the pretraining bought.
+what the pretraining bought; it trains and evaluates while CLASS's evaluation runs (its output in
+`knn_random.log`).
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ import os
 import shutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -45,7 +48,8 @@ PRESETS: dict[str, Preset] = {
     # in ~5.2 min), 1800 steps (~5.8 min) 35-36.5 % of 200 for each of two seeds (README "The quickstart").
     # 50 evaluation episodes (~45 s each way) make the two rates comparable; 20 leave a +-10-point noise.
     "fetch_push": Preset(
-        episodes=100, steps=1800, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
+        episodes=100, steps=1800, batch_size=32, eval_episodes=50,
+        env_args=("--env.type=fetch_push",),
         policy_args=("--policy.resize_shape=[64,64]", "--policy.resnet_stages=2", "--policy.k_nn=64",
                      "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
@@ -58,9 +62,19 @@ PRESETS: dict[str, Preset] = {
 }  # fmt: skip
 
 
-def _run(cmd: list[str]) -> None:
-    logger.info("$ %s", " ".join(cmd))
-    subprocess.run(cmd, check=True)
+def _run(cmd: list[str], log: Path | None = None, threads: int | None = None) -> None:
+    """Run one entry point; `log`: its output goes to that file (a leg running beside another), `threads`:
+    its torch threads (two processes on two cores each take one: spinning OpenMP threads oversubscribe)."""
+    env = None if threads is None else {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    if log is None:
+        logger.info("$ %s", " ".join(cmd))
+        subprocess.run(cmd, check=True, env=env)
+        return
+    logger.info("$ %s > %s", " ".join(cmd), log)
+    with open(log, "a") as sink:
+        proc = subprocess.run(cmd, stdout=sink, stderr=subprocess.STDOUT, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{cmd[2]} exited with {proc.returncode}; its output is in {log}")
 
 
 def train(
@@ -74,8 +88,11 @@ def train(
     backbone_weights: str | None,
     extra: tuple[str, ...] = (),
     save_freq: int | None = None,
+    log: Path | None = None,
+    threads: int | None = None,
 ) -> Path:
-    """lerobot-train one class_knn run into `out/name` (a fresh folder); returns its checkpoints folder."""
+    """lerobot-train one class_knn run into `out/name` (a fresh folder); returns its checkpoints folder.
+    `log` and `threads` as `_run` takes them."""
     train_dir = out / name
     if train_dir.exists():
         shutil.rmtree(train_dir)
@@ -86,27 +103,29 @@ def train(
         f"--batch_size={preset.batch_size}", f"--steps={steps}", f"--save_freq={save_freq or steps}",
         "--num_workers=0", f"--output_dir={train_dir}", "--policy.scheduler_warmup_steps=50",
         f"--log_freq={max(1, steps // 10)}", *preset.policy_args, *extra,
-    ])  # fmt: skip
+    ], log=log, threads=threads)  # fmt: skip
     return train_dir / "checkpoints"
 
 
-def evaluate(checkpoint: Path, eval_dir: Path, preset: Preset, eval_episodes: int, device: str) -> dict:
-    """lerobot-eval a checkpoint's pretrained_model into `eval_dir` (a fresh folder); LeRobot's overall figures."""
+def evaluate(
+    checkpoint: Path,
+    eval_dir: Path,
+    preset: Preset,
+    eval_episodes: int,
+    device: str,
+    log: Path | None = None,
+    threads: int | None = None,
+) -> dict:
+    """lerobot-eval a checkpoint's pretrained_model into `eval_dir` (a fresh folder); returns what the
+    quickstart reports of it (LeRobot's overall figures, and the checkpoint's held-out metric)."""
     if eval_dir.exists():
         shutil.rmtree(eval_dir)
     _run([
         sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", *preset.env_args,
         f"--eval.n_episodes={eval_episodes}", "--eval.batch_size=1", f"--policy.device={device}",
         f"--output_dir={eval_dir}",
-    ])  # fmt: skip
-    return json.loads((eval_dir / "eval_info.json").read_text())["overall"]
-
-
-def train_and_eval(name: str, eval_episodes: int, **train_kwargs) -> dict:
-    """lerobot-train one class_knn run into `out/name` (`train`'s arguments), then lerobot-eval its last checkpoint."""
-    checkpoint = train(name, **train_kwargs) / "last" / "pretrained_model"
-    out, preset, device = train_kwargs["out"], train_kwargs["preset"], train_kwargs["device"]
-    overall = evaluate(checkpoint, out / f"{name}_eval", preset, eval_episodes, device)
+    ], log=log, threads=threads)  # fmt: skip
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
     heldout = checkpoint / "heldout_retrieval.json"
     return {
         "checkpoint": str(checkpoint),
@@ -115,6 +134,14 @@ def train_and_eval(name: str, eval_episodes: int, **train_kwargs) -> dict:
         "videos": overall.get("video_paths", [])[:3],
         "heldout_retrieval": json.loads(heldout.read_text()) if heldout.exists() else None,
     }
+
+
+def train_and_eval(name: str, eval_episodes: int, **train_kwargs) -> dict:
+    """lerobot-train one class_knn run into `out/name` (`train`'s arguments), then lerobot-eval its last checkpoint."""
+    checkpoint = train(name, **train_kwargs) / "last" / "pretrained_model"
+    out, preset, device = train_kwargs["out"], train_kwargs["preset"], train_kwargs["device"]
+    log, threads = train_kwargs.get("log"), train_kwargs.get("threads")
+    return evaluate(checkpoint, out / f"{name}_eval", preset, eval_episodes, device, log=log, threads=threads)
 
 
 def quickstart(
@@ -141,13 +168,26 @@ def quickstart(
                     **preset.record_kwargs)  # fmt: skip
     logger.info("Recorded %d expert episodes (%d dropped) into %s", report.recorded, report.dropped, data)
     n_eval = eval_episodes or preset.eval_episodes
-    common = dict(data=data, repo_id=repo_id, out=out, preset=preset, eval_episodes=n_eval, device=device,
+    common = dict(data=data, repo_id=repo_id, out=out, preset=preset, device=device,
                   backbone_weights=backbone_weights)  # fmt: skip
-    result = {"task": task, "class_knn": train_and_eval("class_knn", steps=steps or preset.steps, **common)}
-    if baseline:  # the same kNN over the untrained encoder: one step at learning rate 0
-        result["knn_random"] = train_and_eval(
-            "knn_random", steps=1, extra=("--policy.optimizer_lr=0", "--policy.heldout_fraction=0"), **common
-        )
+    checkpoint = train("class_knn", steps=steps or preset.steps, **common) / "last" / "pretrained_model"
+    evaluate_class = partial(evaluate, checkpoint, out / "class_knn_eval", preset, n_eval, device)
+    if not baseline:
+        result = {"task": task, "class_knn": evaluate_class()}
+    else:
+        # The same kNN over the untrained encoder (one step at learning rate 0) trains and evaluates beside
+        # CLASS's evaluation: lerobot-eval keeps about one core busy (software rendering, one image a query), so
+        # on 2 cores the two legs overlap at a torch thread each. The baseline's output goes to its log.
+        log = out / "knn_random.log"
+        log.unlink(missing_ok=True)
+        logger.info("knn_random (the untrained encoder) runs beside CLASS's evaluation; its log: %s", log)
+        with ThreadPoolExecutor(max_workers=2) as legs:
+            random_leg = legs.submit(
+                train_and_eval, "knn_random", n_eval, steps=1, log=log, threads=1,
+                extra=("--policy.optimizer_lr=0", "--policy.heldout_fraction=0"), **common,
+            )  # fmt: skip
+            class_leg = legs.submit(evaluate_class, threads=1)
+            result = {"task": task, "class_knn": class_leg.result(), "knn_random": random_leg.result()}
     summary = {
         "task": task,
         "class_knn_success_%": result["class_knn"]["success_rate"],
