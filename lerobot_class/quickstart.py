@@ -21,6 +21,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 logger = logging.getLogger(__name__)
 
@@ -48,8 +49,7 @@ PRESETS: dict[str, Preset] = {
     # in ~5.2 min), 1800 steps (~5.8 min) 35-36.5 % of 200 for each of two seeds (README "The quickstart").
     # 50 evaluation episodes (~45 s each way) make the two rates comparable; 20 leave a +-10-point noise.
     "fetch_push": Preset(
-        episodes=100, steps=1800, batch_size=32, eval_episodes=50,
-        env_args=("--env.type=fetch_push",),
+        episodes=100, steps=1800, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
         policy_args=("--policy.resize_shape=[64,64]", "--policy.resnet_stages=2", "--policy.k_nn=64",
                      "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
@@ -116,8 +116,8 @@ def evaluate(
     log: Path | None = None,
     threads: int | None = None,
 ) -> dict:
-    """lerobot-eval a checkpoint's pretrained_model into `eval_dir` (a fresh folder); returns what the
-    quickstart reports of it (LeRobot's overall figures, and the checkpoint's held-out metric)."""
+    """lerobot-eval a checkpoint's pretrained_model into `eval_dir` (a fresh folder); LeRobot's overall figures.
+    `log` and `threads` as `_run` takes them."""
     if eval_dir.exists():
         shutil.rmtree(eval_dir)
     _run([
@@ -125,7 +125,13 @@ def evaluate(
         f"--eval.n_episodes={eval_episodes}", "--eval.batch_size=1", f"--policy.device={device}",
         f"--output_dir={eval_dir}",
     ], log=log, threads=threads)  # fmt: skip
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    return json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+
+
+def eval_report(checkpoint: Path, eval_dir: Path, *args: Any, **kwargs: Any) -> dict:
+    """`evaluate` (same arguments), then what the quickstart reports of it: the success rate, the first
+    videos and the checkpoint's held-out metric."""
+    overall = evaluate(checkpoint, eval_dir, *args, **kwargs)
     heldout = checkpoint / "heldout_retrieval.json"
     return {
         "checkpoint": str(checkpoint),
@@ -136,12 +142,15 @@ def evaluate(
     }
 
 
-def train_and_eval(name: str, eval_episodes: int, **train_kwargs) -> dict:
+def train_and_eval(
+    name: str, eval_episodes: int, log: Path | None = None, threads: int | None = None, **train_kwargs: Any
+) -> dict:
     """lerobot-train one class_knn run into `out/name` (`train`'s arguments), then lerobot-eval its last checkpoint."""
-    checkpoint = train(name, **train_kwargs) / "last" / "pretrained_model"
+    checkpoint = train(name, log=log, threads=threads, **train_kwargs) / "last" / "pretrained_model"
     out, preset, device = train_kwargs["out"], train_kwargs["preset"], train_kwargs["device"]
-    log, threads = train_kwargs.get("log"), train_kwargs.get("threads")
-    return evaluate(checkpoint, out / f"{name}_eval", preset, eval_episodes, device, log=log, threads=threads)
+    return eval_report(
+        checkpoint, out / f"{name}_eval", preset, eval_episodes, device, log=log, threads=threads
+    )
 
 
 def quickstart(
@@ -171,7 +180,7 @@ def quickstart(
     common = dict(data=data, repo_id=repo_id, out=out, preset=preset, device=device,
                   backbone_weights=backbone_weights)  # fmt: skip
     checkpoint = train("class_knn", steps=steps or preset.steps, **common) / "last" / "pretrained_model"
-    evaluate_class = partial(evaluate, checkpoint, out / "class_knn_eval", preset, n_eval, device)
+    evaluate_class = partial(eval_report, checkpoint, out / "class_knn_eval", preset, n_eval, device)
     if not baseline:
         result = {"task": task, "class_knn": evaluate_class()}
     else:
