@@ -132,7 +132,7 @@ def _red_mask(img: np.ndarray) -> np.ndarray:
 
 
 def test_no_antialiasing_changes_pixels_not_physics(env):
-    """multisamples=0 (the quickstart's fast frames): the same physics and scene, harder edges."""
+    """multisamples=0 (no anti-aliasing): the same physics and scene, harder edges."""
     flat = fetch.make_fetch_env(multisamples=0)
     try:
         assert (env.multisamples, flat.multisamples) == (4, 0)

@@ -32,7 +32,7 @@ from gym_aloha.env import AlohaEnv
 from gym_aloha.tasks.sim import InsertionTask, TransferCubeTask
 from gymnasium import spaces
 
-from . import descriptions
+from . import check_render_setting, descriptions
 
 logger = logging.getLogger(__name__)
 
@@ -156,14 +156,8 @@ class FastAlohaEnv(AlohaEnv):
         for name, value in (("observation_height", height), ("observation_width", width)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value <= 0:
                 raise ValueError(f"{name} must be a positive int (pixels), got {value!r}")
-        for name, value, hint in (
-            ("shadow_size", shadow_size, "0: no shadows; None: scaled with the image"),
-            ("multisamples", multisamples, "0: no anti-aliasing; None: the stock 4"),
-        ):
-            if value is not None and (
-                isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0
-            ):
-                raise ValueError(f"{name} must be an int >= 0 or None ({hint}), got {value!r}")
+        check_render_setting("shadow_size", shadow_size, "0: no shadows; None: scaled with the image")
+        check_render_setting("multisamples", multisamples, "0: no anti-aliasing; None: the stock 4")
         # AlohaEnv.__init__ builds the task via _make_env_task, which needs these attributes.
         self.cameras = cameras
         self._image_size = (int(height), int(width))

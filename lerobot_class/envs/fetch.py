@@ -14,14 +14,13 @@ Task: `FetchPush-v4` (block gripper, 4-D action = end-effector delta xyz + gripp
 from __future__ import annotations
 
 import logging
-import numbers
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from . import descriptions
+from . import check_render_setting, descriptions
 
 logger = logging.getLogger(__name__)
 
@@ -132,15 +131,7 @@ class FetchImageEnv(gym.Wrapper):
         super().__init__(env)
         if variant not in (None, "dyn_cam"):
             raise ValueError(f"Unknown Fetch variant {variant!r}; valid: [None, 'dyn_cam'].")
-        if multisamples is not None and (
-            isinstance(multisamples, bool)
-            or not isinstance(multisamples, numbers.Integral)
-            or multisamples < 0
-        ):
-            raise ValueError(
-                f"multisamples must be an int >= 0 or None (0: no anti-aliasing; None: MuJoCo's 4), "
-                f"got {multisamples!r}"
-            )
+        check_render_setting("multisamples", multisamples, "0: no anti-aliasing; None: MuJoCo's 4")
         import mujoco
 
         self._mujoco = mujoco
