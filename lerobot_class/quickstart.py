@@ -43,14 +43,14 @@ PRESETS: dict[str, Preset] = {
     # 100 FetchPush demos are ~2.5k frames (the expert succeeds in ~25 steps). Keys are the image features
     # alone: with the gripper state in the key, retrieval follows the gripper and ignores the block and goal
     # (25 % vs 15 % success measured here). The paper's k_nn 64, re-planning every 4 steps. A trunk cut after
-    # its second stage (stride 8: a 7x7 keypoint grid at the 57x57 crop, where the block is ~3 px and a 3-stage
-    # trunk sees a 4x4 grid) at 64x64, batch 32 and quantile 0.05 (~1.5 positives per anchor): 1200 steps (~3.6
-    # min in fp32 on 2 cores) reach 29.5 % of 600 episodes over three training seeds (the 3-stage trunk: 25 %
-    # in ~5.2 min), 1800 steps (~5.8 min) 35-36.5 % of 200 for each of two seeds (README "The quickstart").
-    # 50 evaluation episodes (~45 s each way) make the two rates comparable; 20 leave a +-10-point noise.
+    # its second stage (stride 8: a 7x7 keypoint grid at the 50x50 crop, where the block is ~3 px and a 3-stage
+    # trunk sees a 4x4 grid), batch 32 and quantile 0.05 (~1.5 positives per anchor), 1800 steps: at 56x56,
+    # 36.7 % of 300 episodes over three training seeds in 18 % less step time than at 64x64 (39.0 %, within one
+    # standard error); 1200 steps at 64x64 gave 29.5 % of 600 and batch 24 30.5 % of 200 (README "The
+    # quickstart"). 50 evaluation episodes make the two rates comparable; 20 leave a +-10-point noise.
     "fetch_push": Preset(
         episodes=100, steps=1800, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
-        policy_args=("--policy.resize_shape=[64,64]", "--policy.resnet_stages=2", "--policy.k_nn=64",
+        policy_args=("--policy.resize_shape=[56,56]", "--policy.resnet_stages=2", "--policy.k_nn=64",
                      "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
     ),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -96,6 +97,34 @@ def test_notebooks_are_committed_with_their_outputs(name):
     images = [o for c in code for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
     errors = [o for c in code for o in c.get("outputs", []) if o.get("output_type") == "error"]
     assert images and not errors
+
+
+def test_quickstart_notebook_follows_the_quickstart_preset(monkeypatch):
+    """The notebook's default (non-full-scale, non-tiny) sizes are `lerobot-class quickstart`'s preset."""
+    import nbformat
+
+    from lerobot_class.quickstart import PRESETS
+
+    monkeypatch.delenv("CLASS_NOTEBOOK_TINY", raising=False)
+    nb = nbformat.read(EXAMPLES / "quickstart.ipynb", as_version=4)
+    params = next(c for c in nb.cells if "parameters" in c.metadata.get("tags", []))
+    ns: dict = {}
+    exec(params.source, ns)  # noqa: S102 (the repository's own notebook cell: plain assignments)
+    preset = PRESETS["fetch_push"]
+    flags = dict(a.removeprefix("--policy.").split("=", 1) for a in preset.policy_args)
+    notebook = {
+        "episodes": ns["NUM_EPISODES"], "steps": ns["TRAIN_STEPS"], "batch_size": ns["BATCH_SIZE"],
+        "eval_episodes": ns["EVAL_EPISODES"], "resize_shape": list(ns["RESIZE"]),
+        "resnet_stages": ns["RESNET_STAGES"], "k_nn": ns["K_NN"], "n_action_steps": ns["N_ACTION_STEPS"],
+        "pair_quantile": ns["PAIR_QUANTILE"],
+    }  # fmt: skip
+    expected = {
+        "episodes": preset.episodes, "steps": preset.steps, "batch_size": preset.batch_size,
+        "eval_episodes": preset.eval_episodes, "resize_shape": json.loads(flags["resize_shape"]),
+        "resnet_stages": int(flags["resnet_stages"]), "k_nn": int(flags["k_nn"]),
+        "n_action_steps": int(flags["n_action_steps"]), "pair_quantile": float(flags["pair_quantile"]),
+    }  # fmt: skip
+    assert notebook == expected
 
 
 # ---------------------------------------------------------------------------------- notebooks (slow)
