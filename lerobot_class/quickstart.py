@@ -45,9 +45,9 @@ PRESETS: dict[str, Preset] = {
     # (25 % vs 15 % success measured here). The paper's k_nn 64, re-planning every 4 steps. A trunk cut after
     # its second stage (stride 8: a 7x7 keypoint grid at the 50x50 crop, where the block is ~3 px and a 3-stage
     # trunk sees a 4x4 grid), batch 32 and quantile 0.05 (~1.5 positives per anchor), 1800 steps: at 56x56,
-    # 36.7 % of 300 episodes over three training seeds in 18 % less step time than at 64x64 (39.0 %, within one
-    # standard error); 1200 steps at 64x64 gave 29.5 % of 600 and batch 24 30.5 % of 200 (README "The
-    # quickstart"). 50 evaluation episodes make the two rates comparable; 20 leave a +-10-point noise.
+    # 36.9 % of 750 episodes over three training seeds in 18 % less step time than at 64x64 (37.6 %); 1200
+    # steps at 64x64 gave 29.5 % of 600 and batch 24 30.5 % of 200 (README "The quickstart").
+    # 50 evaluation episodes make the two rates comparable; 20 leave a +-10-point noise.
     "fetch_push": Preset(
         episodes=100, steps=1800, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
         policy_args=("--policy.resize_shape=[56,56]", "--policy.resnet_stages=2", "--policy.k_nn=64",
