@@ -130,6 +130,10 @@ def test_success_benchmark_tiny(tmp_path):
         ("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]),
         ("pair_cache.py", ["speed-up", "recall"]),
         (
+            "record_speed.py",
+            ["| fetch_push | 2 |", "| pusht | 2 |", "| aloha_transfer_cube | 2 |", "x | True |"],
+        ),
+        (
             "step_profile.py",
             [
                 "| channels_last |",

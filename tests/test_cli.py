@@ -110,3 +110,5 @@ def test_record_renders_headless_without_a_gl_backend_set(tmp_path, entry):
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((root / "meta" / "info.json").read_text())["total_frames"] == 3
+    # The env renders on the recorder's own thread: its GL context must be freed there, not at exit.
+    assert "Exception ignored" not in proc.stderr, proc.stderr[-3000:]

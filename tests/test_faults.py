@@ -152,6 +152,15 @@ def _assert_same(root: Path, reference) -> None:
         np.testing.assert_array_equal(got, want)
 
 
+def test_overlapped_recording_equals_one_at_a_time(tmp_path, uninterrupted):
+    """The simulator one episode ahead of the writer (the default) records what one at a time records."""
+    from lerobot_class.demos.record import record
+
+    root = tmp_path / "rec"
+    record("pusht", root=root, num_episodes=3, overlap=False, **KW)
+    _assert_same(root, uninterrupted)
+
+
 def _tear_third_episode(root: Path) -> None:
     """What a kill while episode 2 was being saved leaves (LeRobot's write order): staged frames and an
     encoding folder, a data file without footer, info.json/stats.json already counting it, a torn episodes row."""

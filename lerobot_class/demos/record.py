@@ -17,6 +17,7 @@ import os
 import shutil
 import signal
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -446,6 +447,7 @@ def record(
     image_size: tuple[int, int] | None = None,
     video: bool = True,
     render: dict[str, int] | None = None,
+    overlap: bool = True,
 ) -> RecordReport:
     """Record (or resume recording) `num_episodes` successful episodes of `task` into `root`.
 
@@ -456,6 +458,10 @@ def record(
     `render` sets render-only env options (Aloha: {"shadow_size": 0, "multisamples": 0} renders ~4x faster
     on a CPU, a flatter image; Fetch: {"multisamples": 0}, ~2x); evaluate with the same
     (`--env.shadow_size=0 --env.multisamples=0`).
+
+    `overlap` simulates the next episode while this one is written: the same dataset, 1.48x as fast for
+    FetchPush and 1.22x for Push-T on 2 cores (Aloha 1.03x: its writing is small beside its simulation);
+    False simulates one at a time (the baseline of `benchmarks/record_speed.py`).
 
     Each episode is durable before it is counted, so the same call after a crash or a kill resumes: it keeps
     every finished episode, drops the torn remains of the one in flight and records it again (same seed).
@@ -472,7 +478,8 @@ def record(
         spec = spec.with_frames_as_images()
     if driver not in DRIVERS and driver not in spec.other_drivers:
         raise ValueError(f"Unknown driver {driver!r}; valid: {[*DRIVERS, *spec.other_drivers]}.")
-    env = spec.make_env(variant)  # first: an env that refuses its settings leaves no root behind
+    # The env first: one that refuses its settings leaves no root behind.
+    sim = _Simulator(partial(spec.make_env, variant))
     root = Path(root)
     wanted = RecordState(task, variant, driver, seed, max_steps or spec.max_steps, next_seed=seed)
     wanted.image_size = None if spec.image_size is None else list(spec.image_size)
@@ -481,18 +488,22 @@ def record(
     try:
         state = _open_root(root, repo_id, spec, wanted, default_spec.image_size)
     except BaseException:
-        env.close()
+        sim.close()
         raise
     drivers = {"expert": spec.expert, "random": RandomWalkDriver, **spec.other_drivers}
     episode_driver = drivers[driver]()
+    simulate = partial(sim.episode, episode_driver, spec, max_steps=state.max_steps)
     bar = tqdm(total=num_episodes, initial=state.recorded, desc=f"Recording {task}", disable=not progress)
     previous = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
-    dataset = None
+    dataset = ahead = None
     try:
         while state.recorded < num_episodes:
             ep_seed = state.next_seed
-            frames, success = _run_episode(env, episode_driver, spec, ep_seed, state.max_steps)
-            if success or episode_driver.keeps_failures:
+            frames, success = (ahead or simulate(ep_seed)).result()
+            kept = success or episode_driver.keeps_failures
+            more = state.recorded + kept < num_episodes
+            ahead = simulate(ep_seed + 1) if overlap and more else None
+            if kept:
                 dataset = _open_writer(repo_id, root)
                 _commit_episode(dataset, frames, spec.description)
                 dataset = None
@@ -514,19 +525,50 @@ def record(
     finally:
         signal.signal(signal.SIGTERM, previous)
         bar.close()
+        if ahead is not None:
+            ahead.cancel()  # an episode past the last one needed, or one after a failure: never written
         if dataset is not None:  # a save that failed (e.g. a full disk): close, then drop its remains
             dataset.finalize()
             try:
                 _drop_torn_tail(root, _durable_episodes(root))
             except Exception as err:  # best effort: the next run drops the tail as well
                 logger.warning("Could not yet drop the failed episode's files in %s: %s", root, err)
-        env.close()
+        sim.close()
     tried = state.recorded + state.dropped
     report = RecordReport(root, state.recorded, state.dropped, state.recorded / max(tried, 1))
     card_kwargs = write_dataset_card(root, repo_id, spec, state, report)
     if push_to_hub:
         LeRobotDataset(repo_id, root=root).push_to_hub(**card_kwargs)  # our card, not LeRobot's default
     return report
+
+
+class _Simulator:
+    """A task's env on a thread of its own, running whole episodes there in the order they are asked for.
+
+    Why a thread: MuJoCo's physics and rendering and LeRobot's PNG/AV1 encoding release the GIL, so on 2 cores
+    the next episode simulates while the writer saves this one. Everything the env does (made, stepped,
+    rendered, closed) happens on that thread: a GL context is current on one thread only, so the envs' `close`
+    frees theirs (Aloha's included) on the thread that rendered with it.
+    """
+
+    def __init__(self, make_env: Callable[[], gym.Env]):
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="record-sim")
+        try:
+            self._env = self._thread.submit(make_env).result()
+        except BaseException:
+            self._thread.shutdown()
+            raise
+
+    def episode(self, driver: Driver, spec: TaskSpec, seed: int, max_steps: int) -> Future:
+        """`_run_episode` of `seed` on the env's thread; a Future of (frames, success)."""
+        return self._thread.submit(_run_episode, self._env, driver, spec, seed, max_steps)
+
+    def close(self) -> None:
+        """Close the env on its thread (after any episode still running there), then stop the thread."""
+        try:
+            self._thread.submit(self._env.close).result()
+        finally:
+            self._thread.shutdown(cancel_futures=True)
 
 
 def _open_root(

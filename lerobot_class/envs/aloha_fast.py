@@ -231,6 +231,13 @@ class FastAlohaEnv(AlohaEnv):
             return self._last_top.copy()
         return super().render()
 
+    def close(self) -> None:
+        """Free the physics and its GL context now, on the thread that rendered with it. gym_aloha's close
+        leaves them to garbage collection, on whatever thread that runs, where an EGL context still current
+        on the rendering thread cannot be freed (`record` renders on a thread of its own)."""
+        self._env.physics.free()
+        super().close()
+
     def _format_raw_obs(self, raw_obs: dict) -> dict:
         self._last_top = raw_obs.get("images", {}).get("top")
         if self.obs_type == "agent_pos":
