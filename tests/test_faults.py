@@ -161,6 +161,33 @@ def test_overlapped_recording_equals_one_at_a_time(tmp_path, uninterrupted):
     _assert_same(root, uninterrupted)
 
 
+def test_sigterm_stops_a_recording_that_then_resumes(tmp_path):
+    """SIGTERM mid-recording (the simulator busy one episode ahead on its thread): the process exits soon,
+    and the same command, run again, records what an uninterrupted recording of that length records."""
+    import subprocess
+
+    from lerobot_class.demos.record import SIDECAR, record
+
+    root = tmp_path / "rec"
+    code = ("import sys; from lerobot_class.demos.record import record; "
+            f"record('pusht', root=sys.argv[1], num_episodes=10_000, **{KW!r})")  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-c", code, str(root)], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (root / SIDECAR).exists() and json.loads((root / SIDECAR).read_text())["recorded"] >= 2:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read()[-3000:]
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "KeyboardInterrupt" in stderr, stderr[-3000:]
+    n = json.loads((root / SIDECAR).read_text())["recorded"] + 1
+    record("pusht", root=root, num_episodes=n, **KW)
+    reference = tmp_path / "reference"
+    record("pusht", root=reference, num_episodes=n, **KW)
+    _assert_same(root, _episodes(reference))
+
+
 def _tear_third_episode(root: Path) -> None:
     """What a kill while episode 2 was being saved leaves (LeRobot's write order): staged frames and an
     encoding folder, a data file without footer, info.json/stats.json already counting it, a torn episodes row."""
