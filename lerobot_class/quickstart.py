@@ -43,15 +43,17 @@ PRESETS: dict[str, Preset] = {
     # 100 FetchPush demos are ~2.5k frames (the expert succeeds in ~25 steps). Keys are the image features
     # alone: with the gripper state in the key, retrieval follows the gripper and ignores the block and goal
     # (25 % vs 15 % success measured here). The paper's k_nn 64, re-planning every 4 steps. A trunk cut after
-    # its second stage (stride 8: a 7x7 keypoint grid at the 50x50 crop, where the block is ~3 px and a 3-stage
-    # trunk sees a 4x4 grid), batch 32 and quantile 0.05 (~1.5 positives per anchor), 1800 steps: at 56x56,
-    # 36.9 % of 750 episodes over three training seeds in 18 % less step time than at 64x64 (37.6 %); 1200
-    # steps at 64x64 gave 29.5 % of 600 and batch 24 30.5 % of 200 (README "The quickstart").
-    # 50 evaluation episodes make the two rates comparable; 20 leave a +-10-point noise.
+    # its second stage (stride 8: a 7x7 keypoint grid at the 50x50 crop of 56x56, where the block is ~3 px),
+    # batch 32 and quantile 0.05 (~1.5 positives per anchor in the batch), and a memory of the last 2048
+    # frames' features in the loss (~100 positives per anchor): 1200 steps reach 36.1 % of 750 episodes over
+    # three training seeds, where 1800 steps without the memory reached 36.9 % and 1200 without it 29.5 %
+    # (64x64) (README "The quickstart"). 50 evaluation episodes make the two rates comparable; 20 leave a
+    # +-10-point noise.
     "fetch_push": Preset(
-        episodes=100, steps=1800, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
+        episodes=100, steps=1200, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
         policy_args=("--policy.resize_shape=[56,56]", "--policy.resnet_stages=2", "--policy.k_nn=64",
-                     "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.use_state_in_keys=false"),
+                     "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.pair_memory_size=2048",
+                     "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
     ),
     "pusht": Preset(
