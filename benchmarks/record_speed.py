@@ -72,8 +72,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for task in args.tasks:
             kwargs = dict(TASKS[task])
-            episodes = episodes_arg or kwargs["episodes"]
-            del kwargs["episodes"]
+            default_episodes = kwargs.pop("episodes")  # the rest are record()'s own settings
+            episodes = episodes_arg or default_episodes
             times: dict[bool, list[float]] = {False: [], True: []}
             same = True
             for repeat in range(repeats):

@@ -546,9 +546,9 @@ class _Simulator:
     """A task's env on a thread of its own, running whole episodes there in the order they are asked for.
 
     Why a thread: much of rendering and of LeRobot's PNG/AV1 encoding runs in C outside the GIL, so on 2 cores
-    the next episode simulates while the writer saves this one (`benchmarks/record_speed.py`). Everything the env does (made, stepped,
-    rendered, closed) happens on that thread: a GL context is current on one thread only, so the envs' `close`
-    frees theirs (Aloha's included) on the thread that rendered with it.
+    the next episode simulates while the writer saves this one (`benchmarks/record_speed.py`). Everything the
+    env does (made, stepped, rendered, closed) happens on that thread: a GL context is current on one thread
+    only, so the envs' `close` frees theirs (Aloha's included) on the thread that rendered with it.
     """
 
     def __init__(self, make_env: Callable[[], gym.Env]):
