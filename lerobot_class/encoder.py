@@ -213,7 +213,8 @@ class ImageAugment(nn.Module):
 
 
 class RgbEncoder(nn.Module):
-    """One camera image -> spatial-softmax keypoints, (B, C, H, W) -> (B, 2 * num_keypoints)."""
+    """One camera image -> spatial-softmax keypoints, (B, C, H, W) -> (B, 2 * num_keypoints), or their linear
+    projection (B, projection_dim) (`out`, named as Diffusion Policy's, so it loads there)."""
 
     def __init__(self, config: ClassKnnConfig):
         super().__init__()
@@ -232,6 +233,10 @@ class RgbEncoder(nn.Module):
                 "Use a larger --policy.resize_shape (or --policy.crop_shape), or fewer --policy.resnet_stages."
             )
         self.pool = SpatialSoftmax(feature_map_shape, num_kp=config.spatial_softmax_num_keypoints)
+        # Optional: a linear map of the keypoints, which can express their differences (cosine over raw keypoints
+        # compares absolute image positions only).
+        keypoint_dim = 2 * config.spatial_softmax_num_keypoints
+        self.out = nn.Linear(keypoint_dim, config.projection_dim) if config.projection_dim else None
         # NHWC input: oneDNN and tensor cores then run NHWC convolutions. The weights stay contiguous, so every
         # optimizer's state (momentum buffers follow the weights' layout) can be saved to safetensors.
         self.channels_last = config.channels_last
@@ -243,7 +248,8 @@ class RgbEncoder(nn.Module):
         # Keypoints in fp32 even under bf16 autocast: their softmax-weighted coordinates are z itself, and bf16
         # (8 bits of mantissa) would quantise them to ~0.5 % of the image. The pool is a small share of the cost.
         with torch.autocast(features.device.type, enabled=False):
-            return torch.flatten(self.pool(features.float()), start_dim=1)
+            keypoints = torch.flatten(self.pool(features.float()), start_dim=1)
+            return keypoints if self.out is None else self.out(keypoints)
 
 
 class StateEncoder(nn.Module):

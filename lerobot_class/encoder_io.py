@@ -38,7 +38,9 @@ RESNETS = {
     ((3, 8, 36, 3), True): "resnet152",
 }
 INPUT_FIELDS = ("camera_keys", "image_shape", "resize_shape", "crop_shape")
-VISION_FIELDS = ("vision_backbone", "resnet_stages", "use_group_norm", "spatial_softmax_num_keypoints")
+VISION_FIELDS = (
+    "vision_backbone", "resnet_stages", "use_group_norm", "spatial_softmax_num_keypoints", "projection_dim",
+)  # fmt: skip
 STATE_FIELDS = ("state_dim", "state_hidden_dim", "state_feature_dim")
 
 
@@ -59,6 +61,7 @@ class EncoderSpec:
     feature_dim: int
     image_normalization: str = "mean_std (LeRobot's ImageNet stats by default)"
     resnet_stages: int = 4  # encoders exported before the field existed kept all four
+    projection_dim: int = 0  # ... and had no projection: z was the keypoints
 
     @classmethod
     def of(cls, config: ClassKnnConfig) -> EncoderSpec:
@@ -73,6 +76,7 @@ class EncoderSpec:
             resnet_stages=config.resnet_stages,
             use_group_norm=config.use_group_norm,
             spatial_softmax_num_keypoints=config.spatial_softmax_num_keypoints,
+            projection_dim=config.projection_dim,
             state_dim=config.state_dim,
             state_hidden_dim=config.state_hidden_dim,
             state_feature_dim=config.state_feature_dim,
@@ -96,6 +100,7 @@ class EncoderSpec:
             "resnet_stages": self.resnet_stages,
             "use_group_norm": self.use_group_norm,
             "spatial_softmax_num_keypoints": self.spatial_softmax_num_keypoints,
+            "projection_dim": self.projection_dim,
             "resize_shape": self.resize_shape,
             "crop_shape": self.crop_shape,
             "state_hidden_dim": self.state_hidden_dim,
@@ -106,7 +111,9 @@ class EncoderSpec:
         if self.camera_keys:
             norm = "GroupNorm" if self.use_group_norm else "BatchNorm"
             stages = "" if self.resnet_stages == 4 else f", {self.resnet_stages} of 4 stages"
-            return f"{self.vision_backbone} ({norm}{stages}, {self.spatial_softmax_num_keypoints} keypoints)"
+            projection = f" -> linear {self.projection_dim}" if self.projection_dim else ""
+            keypoints = f"{self.spatial_softmax_num_keypoints} keypoints{projection}"
+            return f"{self.vision_backbone} ({norm}{stages}, {keypoints})"
         return f"a state MLP ({self.state_dim} -> {self.state_hidden_dim} -> {self.state_feature_dim})"
 
     def check_inputs(self, expected: dict[str, Any], source: str | Path) -> None:
@@ -210,7 +217,9 @@ def weights_architecture(state: dict[str, torch.Tensor]) -> str:
     name = names[0] if len(names) == 1 else f"a ResNet with {blocks} blocks per stage"
     norm = "BatchNorm" if any(k.endswith("running_mean") for k in state) else "GroupNorm"
     stages_kept = "" if len(blocks) == 4 else f", {len(blocks)} of 4 stages"
-    return f"{name} ({norm}{stages_kept})"
+    out = state.get("rgb.out.weight")
+    projection = "" if out is None else f", keypoints -> linear {out.shape[0]}"
+    return f"{name} ({norm}{stages_kept}{projection})"
 
 
 def encoder_image_stats(meta: dict[str, Any]) -> dict[str, dict[str, list]]:

@@ -47,13 +47,14 @@ PRESETS: dict[str, Preset] = {
     # batch 32 and quantile 0.05 (~1.5 positives per anchor in the batch), and a memory of the last 2048
     # frames' features in the loss (~100 positives per anchor): 1200 steps reach 36.1 % of 750 episodes over
     # three training seeds, where 1800 steps without the memory reached 36.9 % and 1200 without it 29.5 %
-    # (64x64) (README "The quickstart"). 50 evaluation episodes make the two rates comparable; 20 leave a
-    # +-10-point noise.
+    # (64x64); z a learnt linear map of the keypoints (projection 64, which can express the block's place
+    # relative to the gripper and the goal) instead of the keypoints: 41.2 % of 750 (README "The quickstart").
+    # 50 evaluation episodes make the two rates comparable; 20 leave a +-10-point noise.
     "fetch_push": Preset(
         episodes=100, steps=1200, batch_size=32, eval_episodes=50, env_args=("--env.type=fetch_push",),
-        policy_args=("--policy.resize_shape=[56,56]", "--policy.resnet_stages=2", "--policy.k_nn=64",
-                     "--policy.n_action_steps=4", "--policy.pair_quantile=0.05", "--policy.pair_memory_size=2048",
-                     "--policy.use_state_in_keys=false"),
+        policy_args=("--policy.resize_shape=[56,56]", "--policy.resnet_stages=2", "--policy.projection_dim=64",
+                     "--policy.k_nn=64", "--policy.n_action_steps=4", "--policy.pair_quantile=0.05",
+                     "--policy.pair_memory_size=2048", "--policy.use_state_in_keys=false"),
         record_kwargs={"video": False},
     ),
     "pusht": Preset(

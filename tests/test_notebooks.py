@@ -117,13 +117,14 @@ def test_quickstart_notebook_follows_the_quickstart_preset(monkeypatch):
         "eval_episodes": ns["EVAL_EPISODES"], "resize_shape": list(ns["RESIZE"]),
         "resnet_stages": ns["RESNET_STAGES"], "k_nn": ns["K_NN"], "n_action_steps": ns["N_ACTION_STEPS"],
         "pair_quantile": ns["PAIR_QUANTILE"], "pair_memory_size": ns["PAIR_MEMORY"],
+        "projection_dim": ns["PROJECTION"],
     }  # fmt: skip
     expected = {
         "episodes": preset.episodes, "steps": preset.steps, "batch_size": preset.batch_size,
         "eval_episodes": preset.eval_episodes, "resize_shape": json.loads(flags["resize_shape"]),
         "resnet_stages": int(flags["resnet_stages"]), "k_nn": int(flags["k_nn"]),
         "n_action_steps": int(flags["n_action_steps"]), "pair_quantile": float(flags["pair_quantile"]),
-        "pair_memory_size": int(flags["pair_memory_size"]),
+        "pair_memory_size": int(flags["pair_memory_size"]), "projection_dim": int(flags["projection_dim"]),
     }  # fmt: skip
     assert notebook == expected
 

@@ -39,6 +39,13 @@ class ClassDiffusionPolicy(DiffusionPolicy):
                     f"{config.encoder_path} is {spec.architecture()}: Diffusion Policy's RGB encoder is the whole "
                     "ResNet trunk, so class_diffusion needs an encoder pretrained with --policy.resnet_stages=4."
                 )
+            if spec.projection_dim not in (0, 2 * spec.spatial_softmax_num_keypoints):
+                raise ValueError(
+                    f"{config.encoder_path} is {spec.architecture()}: Diffusion Policy's RGB encoder maps its "
+                    f"{spec.spatial_softmax_num_keypoints} keypoints to {2 * spec.spatial_softmax_num_keypoints} "
+                    "features (its `out` layer), so class_diffusion needs an encoder pretrained with "
+                    f"--policy.projection_dim=0 or {2 * spec.spatial_softmax_num_keypoints}."
+                )
             if config.crop_shape is None and spec.crop_shape:
                 config.crop_shape = spec.crop_shape
             if config.resize_shape is None and spec.resize_shape:
@@ -53,7 +60,8 @@ class ClassDiffusionPolicy(DiffusionPolicy):
     def _load_class_encoder(
         self, config: ClassDiffusionConfig, encoder: tuple, dataset_stats: dict | None = None
     ) -> None:
-        """Copy the CLASS `rgb.backbone` / `rgb.pool` weights (`read_encoder`'s) into every Diffusion RGB encoder."""
+        """Copy the CLASS `rgb.backbone` / `rgb.pool` (and `rgb.out`, with a projection) weights (`read_encoder`'s)
+        into every Diffusion RGB encoder; without a projection, DP's `out` starts fresh."""
         state, spec, meta = encoder
         spec.check_inputs(_encoder_expectations(config), config.encoder_path)
         check_image_stats(meta, dataset_stats, config.encoder_path)

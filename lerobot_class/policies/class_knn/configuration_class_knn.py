@@ -88,6 +88,11 @@ class ClassKnnConfig(PreTrainedConfig):
         pretrained_backbone_weights: torchvision weights to start from (None: random initialisation).
         use_group_norm: GroupNorm instead of BatchNorm in the backbone (the paper's choice; batch-free).
         spatial_softmax_num_keypoints: keypoints of the spatial softmax (2 features each, per camera).
+        projection_dim: a learnt linear map from each camera's keypoint coordinates to `projection_dim`
+            features, z (0: z is the keypoints themselves, as in the paper). Cosine retrieval over raw
+            keypoints compares where things are in the image; the map can also express where they are
+            relative to each other (a block to the gripper, a goal to the block), which the loss can then
+            learn from the actions. 2 * spatial_softmax_num_keypoints loads into Diffusion Policy's `out`.
         resize_shape: (H, W) every camera is resized to before cropping (None: the dataset's size), e.g. a
             64x64 CPU preset.
         crop_ratio: side of the random (training) / center (acting) crop, as a fraction of the image.
@@ -155,6 +160,7 @@ class ClassKnnConfig(PreTrainedConfig):
     pretrained_backbone_weights: str | None = "ResNet18_Weights.IMAGENET1K_V1"
     use_group_norm: bool = True
     spatial_softmax_num_keypoints: int = 32
+    projection_dim: int = 0
     resize_shape: tuple[int, int] | None = None
     crop_ratio: float = 0.9
     crop_shape: tuple[int, int] | None = None
@@ -240,6 +246,10 @@ class ClassKnnConfig(PreTrainedConfig):
                 f"heldout_fraction must lie in [0, 1) (0 disables the held-out metric), got "
                 f"{self.heldout_fraction}."
             )
+        if not isinstance(self.projection_dim, int) or self.projection_dim < 0:
+            raise ValueError(
+                f"projection_dim must be an int >= 0 (0: z is the keypoints), got {self.projection_dim!r}."
+            )
         if not self.vision_backbone.startswith("resnet"):
             raise ValueError(f"vision_backbone must be a torchvision ResNet, got {self.vision_backbone!r}.")
         if self.resnet_stages not in (1, 2, 3, 4):
@@ -302,7 +312,7 @@ class ClassKnnConfig(PreTrainedConfig):
     def feature_dim(self) -> int:
         """Dimension of the encoder's output z (all cameras concatenated, or the state MLP)."""
         if self.image_features:
-            return len(self.image_features) * 2 * self.spatial_softmax_num_keypoints
+            return len(self.image_features) * (self.projection_dim or 2 * self.spatial_softmax_num_keypoints)
         return self.state_feature_dim
 
     @property
