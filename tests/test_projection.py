@@ -60,8 +60,7 @@ def test_an_exported_projection_round_trips_and_is_checked(projected_encoder, pu
     assert meta["spec"]["projection_dim"] == 16
     x = {"observation.image": torch.rand(2, 3, 96, 96)}
     torch.testing.assert_close(encoder(x), policy.ema.module(x, augment=False))
-    state = {k: v for k, v in encoder.state_dict().items()}
-    assert weights_architecture(state) == "resnet18 (GroupNorm, keypoints -> linear 16)"
+    assert weights_architecture(encoder.state_dict()) == "resnet18 (GroupNorm, keypoints -> linear 16)"
     # A policy built without the projection refuses it by name, with the flag that matches.
     with pytest.raises(ValueError, match=r"8 keypoints -> linear 16.*--policy.projection_dim=16"):
         ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(folder)))

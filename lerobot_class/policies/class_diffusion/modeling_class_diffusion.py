@@ -39,12 +39,12 @@ class ClassDiffusionPolicy(DiffusionPolicy):
                     f"{config.encoder_path} is {spec.architecture()}: Diffusion Policy's RGB encoder is the whole "
                     "ResNet trunk, so class_diffusion needs an encoder pretrained with --policy.resnet_stages=4."
                 )
-            if spec.projection_dim not in (0, 2 * spec.spatial_softmax_num_keypoints):
+            dp_out_width = 2 * spec.spatial_softmax_num_keypoints  # the width of DiffusionRgbEncoder.out
+            if spec.projection_dim not in (0, dp_out_width):
                 raise ValueError(
                     f"{config.encoder_path} is {spec.architecture()}: Diffusion Policy's RGB encoder maps its "
-                    f"{spec.spatial_softmax_num_keypoints} keypoints to {2 * spec.spatial_softmax_num_keypoints} "
-                    "features (its `out` layer), so class_diffusion needs an encoder pretrained with "
-                    f"--policy.projection_dim=0 or {2 * spec.spatial_softmax_num_keypoints}."
+                    f"{spec.spatial_softmax_num_keypoints} keypoints to {dp_out_width} features (its `out` layer), "
+                    f"so class_diffusion needs an encoder pretrained with --policy.projection_dim=0 or {dp_out_width}."
                 )
             if config.crop_shape is None and spec.crop_shape:
                 config.crop_shape = spec.crop_shape
