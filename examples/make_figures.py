@@ -9,7 +9,7 @@ the run), evaluates every checkpoint and the untrained encoder (`knn_random`) wi
   its pair cache;
 - `latent_trajectories.png`: t-SNE of the trained and of the untrained encoder's features, per episode.
 
-    python examples/make_figures.py                        # writes examples/figures/*, ~15 min on 2 cores
+    python examples/make_figures.py                        # writes examples/figures/*, ~15-20 min on 2 cores
     python examples/make_figures.py --steps 40 --episodes 10 --eval-episodes 2 --figures /tmp/figs   # smoke run
 """
 
