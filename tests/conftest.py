@@ -13,7 +13,23 @@ _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 os.environ.setdefault("OMP_NUM_THREADS", str(max(1, _cores // _workers)))
 
+import tempfile  # noqa: E402
+
 import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _temp_files_in_pytest_tmp(tmp_path_factory):
+    """Keep temp files under pytest's own tmp (pruned after a few runs), subprocesses' included.
+
+    LeRobot 0.6's `PreTrainedConfig.from_pretrained` writes a `tempfile.NamedTemporaryFile(delete=False)` per
+    call and never removes it: one run of this suite left ~400 `tmp*.json` files in /tmp.
+    """
+    folder = str(tmp_path_factory.mktemp("tempfiles"))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TMPDIR", folder)
+        mp.setattr(tempfile, "tempdir", folder)
+        yield
 
 
 @pytest.fixture(scope="session")
