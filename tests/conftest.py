@@ -23,7 +23,7 @@ def _temp_files_in_pytest_tmp(tmp_path_factory):
     """Keep temp files under pytest's own tmp (pruned after a few runs), subprocesses' included.
 
     LeRobot 0.6's `PreTrainedConfig.from_pretrained` writes a `tempfile.NamedTemporaryFile(delete=False)` per
-    call and never removes it: one run of this suite left ~400 `tmp*.json` files in /tmp.
+    call and never removes it: one run of this suite (2026-12-23) left 69 `tmp*.json` files in /tmp.
     """
     folder = str(tmp_path_factory.mktemp("tempfiles"))
     with pytest.MonkeyPatch.context() as mp:
