@@ -98,9 +98,11 @@ def build_bank(
 ) -> tuple[Tensor, Tensor]:
     """Encode every frame of `dataset`: returns keys (N, D) and normalised chunks (N, T, A) on the CPU.
 
-    `chunk_of(batch)` turns a preprocessed batch into its bank chunks (default: its actions as they are)."""
+    `chunk_of(batch)` turns a preprocessed batch into its bank chunks (default: its actions as they are).
+    The loader draws its seed from a generator of its own: a bank built at a mid-run checkpoint must leave
+    training's global RNG (crops, noise, the next epoch's shuffle) where it was."""
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers
+        dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, generator=torch.Generator()
     )
     keys, chunks, seen = [], [], []
     for batch in tqdm(loader, desc="Building the kNN bank", disable=not progress, unit="batch"):

@@ -183,7 +183,10 @@ def test_checkpoint_holds_trained_and_untrained_figures(pusht_dataset, pusht_met
     policy._untrained_bank_keys()
     assert torch.equal(torch.get_rng_state(), rng), "the untrained pass must not move training's RNG"
 
+    rng = torch.get_rng_state()
+    # Saving re-encodes the bank: a checkpoint written mid-run must not change the rest of the training.
     policy.save_pretrained(tmp_path / "ckpt")
+    assert torch.equal(torch.get_rng_state(), rng), "saving a checkpoint must not move training's RNG"
     saved = json.loads((tmp_path / "ckpt" / HELDOUT_FILE).read_text())
     episodes = dataset_episode_index(repo_id, root)
     twin.refresh_bank(progress=False)

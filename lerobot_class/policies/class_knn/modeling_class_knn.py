@@ -370,15 +370,14 @@ class ClassKnnPolicy(PreTrainedPolicy):
         meta = self._dataset_meta
         dataset = bank_dataset(meta.repo_id, meta.root, self.config.chunk_size)
         preprocessor, _ = make_class_knn_pre_post_processors(self.config, self._dataset_stats)
-        with torch.random.fork_rng(devices=[]):  # the DataLoader draws a seed: keep training's RNG as is
-            keys, _ = build_bank(
-                lambda batch: self.embed(batch, encoder=encoder),
-                dataset,
-                preprocessor,
-                batch_size=self.config.bank_batch_size,
-                num_workers=self.config.bank_num_workers,
-                progress=False,
-            )
+        keys, _ = build_bank(
+            lambda batch: self.embed(batch, encoder=encoder),
+            dataset,
+            preprocessor,
+            batch_size=self.config.bank_batch_size,
+            num_workers=self.config.bank_num_workers,
+            progress=False,
+        )
         return keys.to(self.bank_keys.device)
 
     @classmethod
