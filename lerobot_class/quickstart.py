@@ -17,6 +17,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
@@ -67,15 +68,19 @@ PRESETS: dict[str, Preset] = {
 
 def _run(cmd: list[str], log: Path | None = None, threads: int | None = None) -> None:
     """Run one entry point; `log`: its output goes to that file (a leg running beside another), `threads`:
-    its torch threads (two processes on two cores each take one: spinning OpenMP threads oversubscribe)."""
-    env = None if threads is None else {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    if log is None:
-        logger.info("$ %s", " ".join(cmd))
-        subprocess.run(cmd, check=True, env=env)
-        return
-    logger.info("$ %s > %s", " ".join(cmd), log)
-    with open(log, "a") as sink:
-        proc = subprocess.run(cmd, stdout=sink, stderr=subprocess.STDOUT, env=env)
+    its torch threads (two processes on two cores each take one: spinning OpenMP threads oversubscribe).
+
+    Each command gets a temp folder of its own (`TMPDIR`), removed when it ends: LeRobot 0.6's
+    `PreTrainedConfig.from_pretrained` leaves a `tmp*.json` behind every time it loads a checkpoint."""
+    with tempfile.TemporaryDirectory(prefix="lerobot_class_run_") as tmp:
+        env = {**os.environ, "TMPDIR": tmp, **({} if threads is None else {"OMP_NUM_THREADS": str(threads)})}
+        if log is None:
+            logger.info("$ %s", " ".join(cmd))
+            subprocess.run(cmd, check=True, env=env)
+            return
+        logger.info("$ %s > %s", " ".join(cmd), log)
+        with open(log, "a") as sink:
+            proc = subprocess.run(cmd, stdout=sink, stderr=subprocess.STDOUT, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"{cmd[2]} exited with {proc.returncode}; its output is in {log}")
 
