@@ -73,7 +73,9 @@ def _run(cmd: list[str], log: Path | None = None, threads: int | None = None) ->
     Each command gets a temp folder of its own (`TMPDIR`), removed when it ends: LeRobot 0.6's
     `PreTrainedConfig.from_pretrained` leaves a `tmp*.json` behind every time it loads a checkpoint."""
     with tempfile.TemporaryDirectory(prefix="lerobot_class_run_") as tmp:
-        env = {**os.environ, "TMPDIR": tmp, **({} if threads is None else {"OMP_NUM_THREADS": str(threads)})}
+        env = {**os.environ, "TMPDIR": tmp}
+        if threads is not None:
+            env["OMP_NUM_THREADS"] = str(threads)
         if log is None:
             logger.info("$ %s", " ".join(cmd))
             subprocess.run(cmd, check=True, env=env)
