@@ -77,18 +77,14 @@ class ThresholdPlan:
         self.m = m
         self.exhaustive = exhaustive
         size = len(i)
-        if exhaustive:  # the m-th smallest squared L2 bounds the m-th smallest DTW: abandon pairs above it
-            cap = float(np.partition(_paired_l2(w, i, j), m - 1)[m - 1]) * (1.0 + 1e-9)
-            d = _paired_dtw(w, self._lo, self._hi, i, j, cap)
-            self.sample: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (d, i, j)
+        if exhaustive:  # the sample is every pair: its m-th smallest is the exact m-th distance
             self.rank = m
-            self.first = float(np.partition(d, m - 1)[m - 1])
-            return
-        self.sample = None
-        q = m / total_pairs(len(w))
-        self.rank = min(
-            size, int(math.ceil(q * size + SAMPLE_Z * math.sqrt(size * q * (1 - q)) + SAMPLE_Z**2))
-        )
+        else:
+            q = m / total_pairs(len(w))
+            self.rank = min(
+                size, int(math.ceil(q * size + SAMPLE_Z * math.sqrt(size * q * (1 - q)) + SAMPLE_Z**2))
+            )
+        # The rank-th smallest squared L2 bounds the rank-th smallest DTW: abandon every pair above it.
         cap = float(np.partition(_paired_l2(w, i, j), self.rank - 1)[self.rank - 1])
         cap *= 1.0 + 1e-9  # DTW <= L2 holds in reals; the margin absorbs rounding when they are equal
         d = _paired_dtw(w, self._lo, self._hi, i, j, cap)
@@ -96,6 +92,7 @@ class ThresholdPlan:
         if not math.isfinite(self.first):  # cannot happen beyond rounding; stay exact regardless
             d = _paired_dtw(w, self._lo, self._hi, i, j, np.inf)
             self.first = float(np.partition(d, self.rank - 1)[self.rank - 1])
+        self.sample: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (d, i, j) if exhaustive else None
 
     def bounds(self) -> Iterator[float]:
         yield self.first
