@@ -7,7 +7,10 @@ bytes included, and every video file byte for byte) and the same recording sidec
 
     MUJOCO_GL=egl python benchmarks/record_speed.py                       # fetch_push 100, pusht 20, aloha 10
     MUJOCO_GL=egl python benchmarks/record_speed.py --tasks fetch_push --episodes 20 --repeats 1
-    MUJOCO_GL=egl python benchmarks/record_speed.py --quick --out=/tmp/record_speed.md   # 2 episodes each
+    MUJOCO_GL=egl python benchmarks/record_speed.py --quick --out=/tmp/record_speed.md   # a smoke run
+
+`--quick` records 2 random-walk episodes of 40 steps a task: it checks that both modes write the same data,
+and its times say nothing of the expert's recordings.
 """
 
 from __future__ import annotations
@@ -59,10 +62,11 @@ def main() -> int:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--episodes", type=int, help="episodes a recording (default: per task, above)")
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--quick", action="store_true", help="2 episodes a task, 1 repeat (a smoke run)")
+    parser.add_argument("--quick", action="store_true", help="2 random-walk episodes a task (a smoke run)")
     parser.add_argument("--out", type=Path, help="also write the table to this markdown file")
     args = parser.parse_args()
     episodes_arg, repeats = (2, 1) if args.quick else (args.episodes, args.repeats)
+    smoke = {"driver": "random", "max_steps": 40} if args.quick else {}
     lines = [
         "| task | episodes | one at a time (s) | overlapped (s) | ratio | same data |",
         "|---|---:|---:|---:|---:|---|",
@@ -71,7 +75,7 @@ def main() -> int:
     ok = True
     with tempfile.TemporaryDirectory() as tmp:
         for task in args.tasks:
-            kwargs = dict(TASKS[task])
+            kwargs = {**TASKS[task], **smoke}
             default_episodes = kwargs.pop("episodes")  # the rest are record()'s own settings
             episodes = episodes_arg or default_episodes
             times: dict[bool, list[float]] = {False: [], True: []}
