@@ -296,24 +296,6 @@ def test_aloha_render_benchmark_quick(tmp_path):
     assert "all physics states identical to stock" in text
 
 
-@pytest.mark.slow
-def test_train_and_eval_at_reduced_size(tmp_path):
-    """Record at 96x128, lerobot-train on it, lerobot-eval in `aloha_fast` at the same size (real CLIs)."""
-    from test_e2e import evaluate, train
-
-    from lerobot_class.demos.record import record
-
-    root, repo_id = tmp_path / "aloha_96", "local/aloha_96"
-    record("aloha_transfer_cube", root=root, repo_id=repo_id, num_episodes=2, driver="random", max_steps=12,
-           progress=False, image_size=(96, 128))  # fmt: skip
-    ckpt = train(repo_id, root, tmp_path / "train")
-    config = json.loads((ckpt / "config.json").read_text())
-    assert config["input_features"]["observation.images.top"]["shape"] == [3, 96, 128]
-    info = evaluate(ckpt, tmp_path / "eval", "--env.type=aloha_fast", "--env.task=AlohaTransferCube-v0",
-                    "--env.observation_height=96", "--env.observation_width=128", "--env.episode_length=5")  # fmt: skip
-    assert info["per_group"]["aloha_fast"]["n_episodes"] == info["overall"]["n_episodes"] == 2  # 2 async envs
-
-
 def test_render_is_the_frame_the_policy_saw():
     """env.render() (lerobot-eval's videos) is a fresh render of the current state at the observation size
     by default, served from the step's own frame; a larger visualization size is still rendered at that size."""

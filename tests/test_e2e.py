@@ -85,22 +85,26 @@ def pusht_ckpt(pusht_dataset, tmp_path_factory):
     )
 
 
+ALOHA_SIZE = (96, 128)  # rendered directly at a reduced size, as benchmarks/success.py records Aloha
+
+
 @pytest.fixture(scope="session")
 def aloha_dataset(tmp_path_factory):
     from lerobot_class.demos.record import record
 
     root = tmp_path_factory.mktemp("datasets") / "aloha_tiny"
     record("aloha_transfer_cube", root=root, repo_id="local/aloha_tiny", num_episodes=2, seed=0,
-           driver="random", max_steps=12, progress=False)  # fmt: skip
+           driver="random", max_steps=12, progress=False, image_size=ALOHA_SIZE)  # fmt: skip
     return "local/aloha_tiny", root
 
 
 @pytest.fixture(scope="module")
 def aloha_ckpt(aloha_dataset, tmp_path_factory):
     repo_id, root = aloha_dataset
-    return train(
-        repo_id, root, tmp_path_factory.mktemp("train_aloha") / "out", "--policy.resize_shape=[48,64]"
-    )
+    ckpt = train(repo_id, root, tmp_path_factory.mktemp("train_aloha") / "out")
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["input_features"]["observation.images.top"]["shape"] == [3, *ALOHA_SIZE]
+    return ckpt
 
 
 @pytest.mark.slow
@@ -119,8 +123,10 @@ def test_train_then_eval_pusht(pusht_ckpt, env_type, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("env_type", ["aloha", "aloha_fast", "aloha_dyn_cam"])
 def test_train_then_eval_aloha(aloha_ckpt, env_type, tmp_path):
+    """Trained at 96x128: `aloha_fast` renders at that size, the stock envs at 480x640 (resized by the encoder)."""
+    size = [f"--env.observation_height={ALOHA_SIZE[0]}", f"--env.observation_width={ALOHA_SIZE[1]}"]
     info = evaluate(aloha_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.task=AlohaTransferCube-v0",
-                    "--env.episode_length=5")  # fmt: skip
+                    "--env.episode_length=5", *(size if env_type == "aloha_fast" else []))  # fmt: skip
     assert info["per_group"][env_type]["n_episodes"] == info["overall"]["n_episodes"]
 
 
@@ -237,17 +243,22 @@ def test_lerobot_train_on_two_processes(pusht_dataset, pusht_meta, tmp_path):
     assert json.loads((ckpt / "config.json").read_text())["tau_nn"] == report["tau_nn_sweep"]["best_tau_nn"]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("env_type", ["fetch_push", "fetch_push_dyn_cam"])
-def test_train_then_eval_fetch(env_type, tmp_path_factory, tmp_path):
+@pytest.fixture(scope="module")
+def fetch_ckpt(tmp_path_factory):
     pytest.importorskip("gymnasium_robotics")
     from lerobot_class.demos.record import record
 
     root = tmp_path_factory.mktemp("datasets") / "fetch_tiny"
     record("fetch_push", root=root, repo_id="local/fetch_tiny", num_episodes=2, seed=0, max_steps=20, progress=False,
            driver="random")  # fmt: skip
-    ckpt = train("local/fetch_tiny", root, tmp_path / "train", "--policy.resize_shape=[48,48]")
-    info = evaluate(ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=5")
+    out = tmp_path_factory.mktemp("train_fetch") / "out"
+    return train("local/fetch_tiny", root, out, "--policy.resize_shape=[48,48]")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_type", ["fetch_push", "fetch_push_dyn_cam"])
+def test_train_then_eval_fetch(fetch_ckpt, env_type, tmp_path):
+    info = evaluate(fetch_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=5")
     assert info["per_group"][env_type]["n_episodes"] == info["overall"]["n_episodes"]
 
 
