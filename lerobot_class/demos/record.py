@@ -38,6 +38,7 @@ from ..atomic import (
 from ..envs import descriptions
 from ..envs.fetch import FPS as FETCH_FPS
 from ..envs.fetch import MAX_STEPS as FETCH_MAX_STEPS
+from ..envs.variants import VARIANTS, wrap_variant
 from .fetch_expert import FEATURES as FETCH_FEATURES
 from .fetch_expert import FetchPushExpert, fetch_frame
 
@@ -347,20 +348,11 @@ FETCH_PUSH = TaskSpec(
 )
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (PUSHT, ALOHA_TRANSFER_CUBE, FETCH_PUSH)}
-VARIANTS: dict[str, tuple[str, ...]] = {
-    "pusht": ("rand_color",),
-    "aloha_transfer_cube": ("dyn_cam",),
-    "fetch_push": ("dyn_cam",),
-}
 DRIVERS = ("expert", "random")
 
 
 def _wrap_variant(env: gym.Env, task: str, variant: str | None) -> gym.Env:
-    if variant is None:
-        return env
-    from ..envs.variants import wrap_variant
-
-    return wrap_variant(env, task, variant)
+    return env if variant is None else wrap_variant(env, task, variant)
 
 
 def get_task(name: str, variant: str | None = None) -> TaskSpec:

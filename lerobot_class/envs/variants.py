@@ -131,13 +131,18 @@ VARIANT_WRAPPERS = {
     ("pusht", "rand_color"): PushTRandColor,
     ("aloha_transfer_cube", "dyn_cam"): RotatingCamera,
 }
+# The Fetch env builds its moving camera itself (envs/fetch.py): no wrapper.
+BUILT_IN_VARIANTS = {("fetch_push", "dyn_cam")}
+_PAIRS = [*VARIANT_WRAPPERS, *sorted(BUILT_IN_VARIANTS)]
+#: task -> its variants: the one list that the recorder validates against and `wrap_variant` serves.
+VARIANTS: dict[str, tuple[str, ...]] = {task: tuple(v for t, v in _PAIRS if t == task) for task, _ in _PAIRS}
 
 
 def wrap_variant(env: gym.Env, task: str, variant: str) -> gym.Env:
     """Wrap `env` of `task` in the named heterogeneous variant (errors list the valid pairs)."""
     if (task, variant) in VARIANT_WRAPPERS:
         return VARIANT_WRAPPERS[(task, variant)](env)
-    if task == "fetch_push" and variant == "dyn_cam":
-        return env  # the Fetch env builds its moving camera itself (envs/fetch.py)
-    valid = [f"{t}:{v}" for t, v in VARIANT_WRAPPERS]
+    if (task, variant) in BUILT_IN_VARIANTS:
+        return env
+    valid = [f"{t}:{v}" for t, vs in VARIANTS.items() for v in vs]
     raise ValueError(f"Unknown variant {variant!r} for task {task!r}; valid task:variant pairs: {valid}.")
