@@ -269,9 +269,12 @@ def _faults():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["pairs", "export", "bank", "shard", "record"])
-def test_killed_commands_recover(scenario, tmp_path):
-    """2 trials of each: real subprocesses SIGKILLed at a seeded random moment, checked, re-run, checked."""
-    result = _faults().run_scenario(scenario, tmp_path, trials=2, quick=True, seed=0)
-    assert result.trials == 2
-    assert result.lost == 0 and result.recovered == 2, result.notes
+@pytest.mark.parametrize(
+    "scenario,trials", [("pairs", 2), ("export", 2), ("bank", 2), ("shard", 1), ("record", 2)]
+)
+def test_killed_commands_recover(scenario, trials, tmp_path):
+    """Real subprocesses SIGKILLed at a seeded random moment, checked, re-run, checked: 2 trials of each, 1 of
+    `shard`, whose setup is 4 commands and each trial 4 more (`benchmarks/faults.py` runs 20 of each)."""
+    result = _faults().run_scenario(scenario, tmp_path, trials=trials, quick=True, seed=0)
+    assert result.trials == trials
+    assert result.lost == 0 and result.recovered == trials, result.notes
