@@ -210,7 +210,7 @@ def _make_pusht(variant: str | None) -> gym.Env:
     env = gym.make(
         "gym_pusht/PushT-v0", obs_type="pixels_agent_pos", observation_width=96, observation_height=96
     )
-    return _wrap_variant(env, "pusht", variant)
+    return wrap_variant(env, "pusht", variant)
 
 
 def _pusht_frame(obs: dict, action: np.ndarray) -> dict[str, np.ndarray]:
@@ -275,7 +275,7 @@ def _make_aloha(variant: str | None, image_size: tuple[int, int] = (480, 640), *
     env = make_aloha_env(
         "AlohaTransferCube-v0", cameras=("top",), observation_height=height, observation_width=width, **render
     )
-    return _wrap_variant(env, "aloha_transfer_cube", variant)
+    return wrap_variant(env, "aloha_transfer_cube", variant)
 
 
 def _aloha_frame(obs: dict, action: np.ndarray) -> dict[str, np.ndarray]:
@@ -349,10 +349,6 @@ FETCH_PUSH = TaskSpec(
 
 TASKS: dict[str, TaskSpec] = {t.name: t for t in (PUSHT, ALOHA_TRANSFER_CUBE, FETCH_PUSH)}
 DRIVERS = ("expert", "random")
-
-
-def _wrap_variant(env: gym.Env, task: str, variant: str | None) -> gym.Env:
-    return env if variant is None else wrap_variant(env, task, variant)
 
 
 def get_task(name: str, variant: str | None = None) -> TaskSpec:

@@ -138,11 +138,11 @@ _PAIRS = [*VARIANT_WRAPPERS, *sorted(BUILT_IN_VARIANTS)]
 VARIANTS: dict[str, tuple[str, ...]] = {task: tuple(v for t, v in _PAIRS if t == task) for task, _ in _PAIRS}
 
 
-def wrap_variant(env: gym.Env, task: str, variant: str) -> gym.Env:
-    """Wrap `env` of `task` in the named heterogeneous variant (errors list the valid pairs)."""
+def wrap_variant(env: gym.Env, task: str, variant: str | None) -> gym.Env:
+    """Wrap `env` of `task` in the named heterogeneous variant, if any (errors list the valid pairs)."""
     if (task, variant) in VARIANT_WRAPPERS:
         return VARIANT_WRAPPERS[(task, variant)](env)
-    if (task, variant) in BUILT_IN_VARIANTS:
+    if variant is None or (task, variant) in BUILT_IN_VARIANTS:
         return env
-    valid = [f"{t}:{v}" for t, vs in VARIANTS.items() for v in vs]
+    valid = [f"{t}:{v}" for t, v in _PAIRS]
     raise ValueError(f"Unknown variant {variant!r} for task {task!r}; valid task:variant pairs: {valid}.")
