@@ -32,7 +32,6 @@ import os
 import platform
 import re
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -144,12 +143,12 @@ SCALES = {
 
 
 def run(cmd: list[str], log: Path) -> None:
-    logger.info("$ %s", " ".join(cmd))
-    env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
-    with log.open("a") as f:
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"command failed (see {log}): {' '.join(cmd)}")
+    """One entry point, offline unless the caller says otherwise, its output appended to `log` (the quickstart's
+    runner: its own temp folder, so LeRobot's checkpoint loads leave no `tmp*.json` in /tmp)."""
+    from lerobot_class.quickstart import run_entry_point
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    run_entry_point(cmd, log=log)
 
 
 def imagenet_available() -> bool:

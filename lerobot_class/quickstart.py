@@ -66,9 +66,10 @@ PRESETS: dict[str, Preset] = {
 }  # fmt: skip
 
 
-def _run(cmd: list[str], log: Path | None = None, threads: int | None = None) -> None:
-    """Run one entry point; `log`: its output goes to that file (a leg running beside another), `threads`:
-    its torch threads (two processes on two cores each take one: spinning OpenMP threads oversubscribe).
+def run_entry_point(cmd: list[str], log: Path | None = None, threads: int | None = None) -> None:
+    """Run one entry point (`lerobot-train`, `lerobot-eval`, ...); `log`: its output goes to that file (a leg
+    running beside another), `threads`: its torch threads (two processes on two cores each take one: spinning
+    OpenMP threads oversubscribe).
 
     Each command gets a temp folder of its own (`TMPDIR`), removed when it ends: LeRobot 0.6's
     `PreTrainedConfig.from_pretrained` leaves a `tmp*.json` behind every time it loads a checkpoint."""
@@ -84,7 +85,8 @@ def _run(cmd: list[str], log: Path | None = None, threads: int | None = None) ->
         with open(log, "a") as sink:
             proc = subprocess.run(cmd, stdout=sink, stderr=subprocess.STDOUT, env=env)
     if proc.returncode != 0:
-        raise RuntimeError(f"{cmd[2]} exited with {proc.returncode}; its output is in {log}")
+        name = cmd[2] if cmd[1:2] == ["-m"] else Path(cmd[0]).name
+        raise RuntimeError(f"{name} exited with {proc.returncode}; its output is in {log}: {' '.join(cmd)}")
 
 
 def train(
@@ -102,11 +104,11 @@ def train(
     threads: int | None = None,
 ) -> Path:
     """lerobot-train one class_knn run into `out/name` (a fresh folder); returns its checkpoints folder.
-    `log` and `threads` as `_run` takes them."""
+    `log` and `threads` as `run_entry_point` takes them."""
     train_dir = out / name
     if train_dir.exists():
         shutil.rmtree(train_dir)
-    _run([
+    run_entry_point([
         sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn",
         f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", "--policy.push_to_hub=false",
         f"--policy.pretrained_backbone_weights={backbone_weights or 'null'}", f"--policy.device={device}",
@@ -127,10 +129,10 @@ def evaluate(
     threads: int | None = None,
 ) -> dict:
     """lerobot-eval a checkpoint's pretrained_model into `eval_dir` (a fresh folder); LeRobot's overall figures.
-    `log` and `threads` as `_run` takes them."""
+    `log` and `threads` as `run_entry_point` takes them."""
     if eval_dir.exists():
         shutil.rmtree(eval_dir)
-    _run([
+    run_entry_point([
         sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}", *preset.env_args,
         f"--eval.n_episodes={eval_episodes}", "--eval.batch_size=1", f"--policy.device={device}",
         f"--output_dir={eval_dir}",

@@ -75,6 +75,26 @@ def test_success_flags_reach_recording_training_and_eval():
     assert draccus.parse(config_class=_Train, args=stages).policy.resnet_stages == 3
 
 
+def test_success_commands_leave_no_temp_files(tmp_path):
+    """Each command success.py runs gets a temp folder that goes when it ends: LeRobot 0.6 leaves a `tmp*.json`
+    behind every checkpoint load (a Push-T table's evaluations left them in /tmp before). The command here
+    leaves one the way LeRobot does; a failing command names itself and its log."""
+    import tempfile
+
+    success = _success_module()
+    temp = Path(tempfile.gettempdir())
+    before = set(temp.glob("tmp*.json"))
+    log = tmp_path / "commands.log"
+    leave = "import tempfile; print(tempfile.NamedTemporaryFile(suffix='.json', delete=False).name)"
+    success.run([sys.executable, "-c", leave], log)
+    left = Path(log.read_text().strip())
+    assert left.name.startswith("tmp") and left.suffix == ".json" and left.parent != temp
+    assert not left.parent.exists()
+    assert set(temp.glob("tmp*.json")) == before
+    with pytest.raises(RuntimeError, match=r"exited with 3; its output is in .*commands\.log"):
+        success.run([sys.executable, "-c", "raise SystemExit(3)"], log)
+
+
 @pytest.mark.slow
 def test_success_benchmark_tiny(tmp_path):
     """The whole protocol at a tiny size, on Push-T doubled by its mirror twins (`--mirror`): every method reads
