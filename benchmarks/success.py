@@ -147,8 +147,7 @@ def run(cmd: list[str], log: Path) -> None:
     runner: its own temp folder, so LeRobot's checkpoint loads leave no `tmp*.json` in /tmp)."""
     from lerobot_class.quickstart import run_entry_point
 
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    run_entry_point(cmd, log=log)
+    run_entry_point(cmd, log=log, env={"HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")})
 
 
 def imagenet_available() -> bool:

@@ -66,24 +66,26 @@ PRESETS: dict[str, Preset] = {
 }  # fmt: skip
 
 
-def run_entry_point(cmd: list[str], log: Path | None = None, threads: int | None = None) -> None:
+def run_entry_point(
+    cmd: list[str], log: Path | None = None, threads: int | None = None, env: dict[str, str] | None = None
+) -> None:
     """Run one entry point (`lerobot-train`, `lerobot-eval`, ...); `log`: its output goes to that file (a leg
     running beside another), `threads`: its torch threads (two processes on two cores each take one: spinning
-    OpenMP threads oversubscribe).
+    OpenMP threads oversubscribe), `env`: variables set for the command only, over this process's.
 
     Each command gets a temp folder of its own (`TMPDIR`), removed when it ends: LeRobot 0.6's
     `PreTrainedConfig.from_pretrained` leaves a `tmp*.json` behind every time it loads a checkpoint."""
     with tempfile.TemporaryDirectory(prefix="lerobot_class_run_") as tmp:
-        env = {**os.environ, "TMPDIR": tmp}
+        child_env = {**os.environ, **(env or {}), "TMPDIR": tmp}
         if threads is not None:
-            env["OMP_NUM_THREADS"] = str(threads)
+            child_env["OMP_NUM_THREADS"] = str(threads)
         if log is None:
             logger.info("$ %s", " ".join(cmd))
-            subprocess.run(cmd, check=True, env=env)
+            subprocess.run(cmd, check=True, env=child_env)
             return
         logger.info("$ %s > %s", " ".join(cmd), log)
         with open(log, "a") as sink:
-            proc = subprocess.run(cmd, stdout=sink, stderr=subprocess.STDOUT, env=env)
+            proc = subprocess.run(cmd, stdout=sink, stderr=subprocess.STDOUT, env=child_env)
     if proc.returncode != 0:
         name = cmd[2] if cmd[1:2] == ["-m"] else Path(cmd[0]).name
         raise RuntimeError(f"{name} exited with {proc.returncode}; its output is in {log}: {' '.join(cmd)}")

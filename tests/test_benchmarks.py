@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -75,7 +76,7 @@ def test_success_flags_reach_recording_training_and_eval():
     assert draccus.parse(config_class=_Train, args=stages).policy.resnet_stages == 3
 
 
-def test_success_commands_leave_no_temp_files(tmp_path):
+def test_success_commands_leave_no_temp_files(tmp_path, monkeypatch):
     """Each command success.py runs gets a temp folder that goes when it ends: LeRobot 0.6 leaves a `tmp*.json`
     behind every checkpoint load (a Push-T table's evaluations left them in /tmp before). The command here
     leaves one the way LeRobot does; a failing command names itself and its log."""
@@ -93,6 +94,11 @@ def test_success_commands_leave_no_temp_files(tmp_path):
     assert set(temp.glob("tmp*.json")) == before
     with pytest.raises(RuntimeError, match=r"exited with 3; its output is in .*commands\.log"):
         success.run([sys.executable, "-c", "raise SystemExit(3)"], log)
+    # The commands run offline unless the caller says otherwise, and this process's own environment stays as it was.
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    offline = tmp_path / "offline.log"
+    success.run([sys.executable, "-c", "import os; print(os.environ['HF_HUB_OFFLINE'])"], offline)
+    assert offline.read_text().strip() == "1" and "HF_HUB_OFFLINE" not in os.environ
 
 
 @pytest.mark.slow
