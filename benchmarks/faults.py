@@ -73,10 +73,18 @@ class Run:
 
 
 def run(cmd: list[str], kill_after: float | None = None, timeout: float = 1800) -> Run:
-    """Run `cmd`; with `kill_after`, SIGKILL its whole process group after that many seconds."""
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+    """Run `cmd`; with `kill_after`, SIGKILL its whole process group after that many seconds.
+
+    The command gets a temp folder of its own (`TMPDIR`), removed when it ends, killed or not: LeRobot 0.6 leaves
+    a `tmp*.json` behind every checkpoint load (the bank scenario loads one per run)."""
+    with (
+        tempfile.TemporaryDirectory(prefix="faults_run_") as tmp,
+        tempfile.TemporaryFile("w+") as out,
+        tempfile.TemporaryFile("w+") as err,
+    ):
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=_env(), start_new_session=True)
+        env = {**_env(), "TMPDIR": tmp}
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env, start_new_session=True)
         try:
             proc.wait(timeout=kill_after if kill_after is not None else timeout)
             rc = proc.returncode

@@ -268,6 +268,26 @@ def _faults():
     return module
 
 
+def test_fault_commands_leave_no_temp_files():
+    """Each command the fault benchmark runs, killed or finished, gets a temp folder that goes when it ends (the
+    bank scenario's checkpoint loads left LeRobot's `tmp*.json` in /tmp before)."""
+    import tempfile
+
+    faults = _faults()
+    temp = Path(tempfile.gettempdir())
+    before = set(temp.glob("tmp*.json"))
+    leave = (
+        "import tempfile; print(tempfile.NamedTemporaryFile(suffix='.json', delete=False).name, flush=True)"
+    )
+    done = faults.run([sys.executable, "-c", leave])
+    left = Path(done.stdout.strip())
+    assert done.rc == 0 and left.suffix == ".json" and left.parent != temp and not left.parent.exists()
+    killed = faults.run([sys.executable, "-c", leave + "; import time; time.sleep(60)"], kill_after=5)
+    left = Path(killed.stdout.strip())
+    assert killed.killed and left.suffix == ".json" and not left.parent.exists()
+    assert set(temp.glob("tmp*.json")) == before
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "scenario,trials", [("pairs", 2), ("export", 2), ("bank", 2), ("shard", 1), ("record", 2)]
