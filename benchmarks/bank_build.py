@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+from common import machine
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.constants import ACTION
 
@@ -99,7 +99,7 @@ def run(episodes: int, resize: int, threads: int, work: Path) -> str:
     lines = [
         f"Bank build over {meta.total_frames} Push-T frames ({episodes} demos, 96x96 PNG frames, encoder input "
         f"{resize}x{resize}, ResNet-18 untrained, batch {batch}, chunk {chunk}), {threads} threads, "
-        f"{platform.processor() or platform.machine()}, torch {torch.__version__}. Both banks are equal.",
+        f"{machine()}, torch {torch.__version__}. Both banks are equal.",
         "",
         "| chunks from | data pass, s | vs baseline | whole build, s | frames/s | vs baseline |",
         "|---|---:|---:|---:|---:|---:|",

@@ -16,13 +16,13 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
-import platform
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from common import machine
 from tqdm import tqdm  # noqa: E402
 
 from lerobot_class.atomic import write_text  # noqa: E402
@@ -84,7 +84,7 @@ def main() -> int:
     cols = ["all three", "gripper", "block", "goal", "redraws per episode"]
     lines = [
         f"FetchPush Dyn-Cam: draws seeing each part at every step of a {MAX_STEPS}-step expert episode "
-        f"({platform.processor() or platform.machine()}, {time.perf_counter() - start:.0f} s)",
+        f"({machine()}, {time.perf_counter() - start:.0f} s)",
         "",
         "| camera draws | n | " + " | ".join(cols) + " |",
         "|---|---|" + "---|" * len(cols),

@@ -13,17 +13,12 @@ figure to quote, the spread shows the noise.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-import sys
 import time
-from pathlib import Path
 
 import numba
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).absolute().parent))  # benchmarks/ (pair_cache)
-from pair_cache import smooth_trajectories  # noqa: E402
+from common import machine
+from pair_cache import smooth_trajectories
 
 from lerobot_class.pairs import action_windows, num_positives  # noqa: E402
 from lerobot_class.pairs.numba_dtw import numba_positive_pairs  # noqa: E402
@@ -92,8 +87,7 @@ def main() -> None:
         f"\nmedian ratio {np.median(ratios):.0f}x (min {min(ratios):.0f}x, max {max(ratios):.0f}x); "
         f"median CPU-time ratio {np.median(cpu_ratios):.0f}x. N={args.n:,}, A={args.dim}, H={args.horizon}, "
         f"q={args.quantile}, m={m:,}; {args.threads} numba threads, aeon n_jobs={args.threads} on "
-        f"{args.aeon_subset} random windows per repeat; {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs."
+        f"{args.aeon_subset} random windows per repeat; {machine()}."
     )
 
 

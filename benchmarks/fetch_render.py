@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+from common import machine
 
 from lerobot_class.atomic import write_text  # noqa: E402
 from lerobot_class.demos.fetch_expert import FetchPushExpert  # noqa: E402
@@ -63,7 +63,7 @@ def main() -> int:
     rates, failures = run(args.episodes, args.steps)
     base = rates[DEFAULT]
     lines = [
-        f"FetchPush image env, {args.episodes} episodes x {args.steps} expert steps, {platform.processor() or platform.machine()}",
+        f"FetchPush image env, {args.episodes} episodes x {args.steps} expert steps, {machine()}",
         "",
         "| render | steps/s | x default |",
         "|---|---:|---:|",

@@ -16,18 +16,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+from common import machine
 
 CHILD = """
-import json, sys, time
+import json, time
 import numpy as np
-sys.path.insert(0, {bench!r})
 from pair_cache import smooth_trajectories
 from lerobot_class.pairs import action_windows, num_positives, planning, smallest
 from lerobot_class.pairs.numba_dtw import numba_positive_pairs
@@ -52,10 +51,11 @@ print(json.dumps({{"cold_s": times[0], "warm_s": times[1], "frames": len(w), "po
 def run_variant(name: str, args: argparse.Namespace, tmp: Path) -> dict:
     out = tmp / f"{name}.npz"
     code = CHILD.format(
-        bench=str(Path(__file__).absolute().parent), n=args.n, dim=args.dim, quantile=args.quantile,
+        n=args.n, dim=args.dim, quantile=args.quantile,
         before=name == "before", out=str(out),
     )  # fmt: skip
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp / f"numba-{name}")}
+    bench = str(Path(__file__).absolute().parent)  # the child imports pair_cache from here
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp / f"numba-{name}"), "PYTHONPATH": bench}
     done = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
     return {**json.loads(done.stdout.strip().splitlines()[-1]), "pairs": dict(np.load(out))}
 
@@ -77,7 +77,7 @@ def main() -> None:
     before, now = results["before"], results["now"]
     same = all(np.array_equal(before["pairs"][k], now["pairs"][k]) for k in before["pairs"])
     lines = [
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; {now['frames']} frames, "
+        f"{machine()}; {now['frames']} frames, "
         f"{args.dim}-D, quantile {args.quantile}: {now['positives']} positives; same pairs: {same}",
         "",
         "| path | first build s (compile + compute) | later build s | first-build ratio |",

@@ -37,7 +37,7 @@ WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
 START=$SECONDS
 
-"$PY" - "$MODE" "$WORK/pairs.tsv" <<'PYTHON'
+PYTHONPATH=benchmarks "$PY" - "$MODE" "$WORK/pairs.tsv" <<'PYTHON'
 """Pairs: torch engine on the device vs the numba engine, identical pairs asserted; DP throughput."""
 import sys
 import time
@@ -46,8 +46,7 @@ import numba
 import numpy as np
 import torch
 
-sys.path.insert(0, "benchmarks")
-from pair_cache import smooth_trajectories  # noqa: E402
+from pair_cache import smooth_trajectories
 
 from lerobot_class.pairs import action_windows, num_positives  # noqa: E402
 from lerobot_class.pairs.numba_dtw import numba_positive_pairs  # noqa: E402

@@ -12,12 +12,12 @@ default number of denoising steps. Prints a markdown table with the ratios measu
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import torch
+from common import machine
 from lerobot.configs import FeatureType, PolicyFeature
 
 
@@ -128,7 +128,7 @@ def main() -> None:
             rows.append((n, index, full, retrieve, dp_ms / full))
             del policy
     lines = [
-        f"Machine: {platform.processor() or platform.machine()}, device {dev}, torch {torch.__version__}, "
+        f"Machine: {machine()}, device {dev}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads. Diffusion Policy: default U-Net, {steps} denoising steps, "
         f"{dp_ms:.1f} ms per action chunk.",
         "",

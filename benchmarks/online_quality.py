@@ -30,6 +30,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from common import machine
 
 REPO_ID = "local/online_quality"
 
@@ -369,7 +370,7 @@ def main(argv: list[str] | None = None) -> str:
         f"horizon {cfg.dtw_horizon}, quantile {cfg.pair_quantile}; exact threshold {pairs.threshold:.4g} "
         f"({len(pairs)} positives, {exact_s:.1f} s incl. cache read/build).",
         "",
-        f"`{command}` on {platform.platform()} ({platform.processor() or platform.machine()}, "
+        f"`{command}` on {platform.platform()} ({machine()}, "
         f"{os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}); wall {wall:.0f} s.",
         "",
     ]

@@ -26,7 +26,6 @@ import json
 import logging
 import multiprocessing
 import os
-import platform
 import resource
 import threading
 import time
@@ -36,6 +35,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from common import machine
 
 from lerobot_class.pairs import action_windows, find_positive_pairs_with_stats, num_positives
 from lerobot_class.pairs.approximate import approximate_positive_pairs, quantile_for
@@ -239,7 +239,7 @@ def approximate_benchmark(args: argparse.Namespace) -> list[str]:
                 print(row, flush=True)
                 logger.info("stats: %s", json.dumps(r, default=str))
     lines.append(
-        f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.threads} "
+        f"\nmachine: {machine()}, {args.threads} "
         f"numba/FAISS threads; H={args.horizon}, q = {args.per_frame} / (N - 1) (~{args.per_frame} positives per "
         f"frame); options {options}. approx s / CPU s: wall and process CPU time of "
         "find_positive_pairs(mode='approximate') from actions (index, plan, candidates + DTW, selection, "
@@ -337,7 +337,7 @@ def main() -> None:
             lines.append(row)
             print(row, flush=True)
     notes = (
-        f"\nmachine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, {args.threads} numba "
+        f"\nmachine: {machine()}, {args.threads} numba "
         f"threads (aeon n_jobs={args.threads}); q={args.quantile}, H={args.horizon}, m = floor(q N(N-1)/2). "
         "exact s / CPU s: wall and process CPU time of the exact numba engine (plan + pass + selection); "
         "Mpairs/s = all N(N-1)/2 pairs per wall second; peak = resident memory above the start of the call; "

@@ -18,14 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import imitability
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).parent))
-import imitability  # noqa: E402
 
 GAPS = ("agent position px", "block-position error px", f"angle error x{imitability.ANGLE_PX:g} px/rad",
         "agent on the block px")  # fmt: skip

@@ -15,12 +15,12 @@ share of convolution kernels (forward + backward) says how much any fusion could
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from common import machine
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_class import ClassKnnConfig
@@ -106,7 +106,7 @@ def main() -> None:
     variants["resnet_stages=2 (stride 8; the quickstart's trunk)"] = (False, False, 2)
 
     lines = [
-        f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"machine: {machine()}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, fp32, batch {args.batch_size}",
         "",
         "| image | variant | s / step | samples / s | x baseline | first calls (compile) s |",

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import platform
 import tempfile
 import time
 from collections.abc import Callable
@@ -33,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
+from common import machine
 
 logger = logging.getLogger("train_speed_benchmark")
 
@@ -377,7 +377,7 @@ def run(setting: Setting, work: Path, threads: int) -> str:
     base_full = rows[0][2]
     lines = [
         f"class_knn training step, batch {setting.batch_size}, {threads} threads, torch {torch.__version__}, "
-        f"{platform.processor() or platform.machine()}{device_note(setting.device)}; "
+        f"{machine()}{device_note(setting.device)}; "
         f"bf16 autocast: {'yes' if bf16_ok else 'no'} ({why}).",
         f"{setting.steps} timed steps of each run after {setting.warmup} warm-up, interleaved (one step of "
         "each run in turn) and reported as per-step medians; ratios against today's code (baseline) timed in "

@@ -3,7 +3,6 @@ writes exactly the reflected frames next to the originals."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -131,7 +130,6 @@ def test_mirror_refuses_what_it_cannot_reflect(tmp_path) -> None:
 
 def test_imitability_mirror_keys_are_the_keys_of_the_mirrored_state() -> None:
     """The oracle's twin keys (both key modes) equal the keys the simulator gives in the reflected state."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     import imitability
 
     for key in ("absolute", "relative", "error"):
