@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -53,15 +53,15 @@ class EncoderSpec:
     resize_shape: tuple[int, ...] | None
     crop_shape: tuple[int, ...] | None
     vision_backbone: str
+    resnet_stages: int
     use_group_norm: bool
     spatial_softmax_num_keypoints: int
+    projection_dim: int
     state_dim: int
     state_hidden_dim: int
     state_feature_dim: int
     feature_dim: int
     image_normalization: str = "mean_std (LeRobot's ImageNet stats by default)"
-    resnet_stages: int = 4  # encoders exported before the field existed kept all four
-    projection_dim: int = 0  # ... and had no projection: z was the keypoints
 
     @classmethod
     def of(cls, config: ClassKnnConfig) -> EncoderSpec:
@@ -88,6 +88,12 @@ class EncoderSpec:
         """The spec as stored in encoder_config.json (lists for tuples; unknown keys ignored)."""
         known = {f.name for f in fields(cls)}
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items() if k in known}
+        missing = sorted(f.name for f in fields(cls) if f.name not in values and f.default is MISSING)
+        if missing:
+            raise ValueError(
+                f"This encoder_config.json's spec lacks {missing}: it was not written by `lerobot-class export` "
+                "of this version. Export the encoder again from its checkpoint."
+            )
         return cls(**values)
 
     def to_json(self) -> dict[str, Any]:

@@ -54,12 +54,13 @@ def test_a_crop_that_leaves_a_one_pixel_map_is_named(pusht_meta):
         assert keypoints.shape == (4, 2 * 8) and keypoints.std(dim=0).max() > 0  # they differ per image
 
 
-def test_spec_carries_the_stage_count_and_old_specs_mean_four(pusht_meta):
+def test_spec_carries_the_stage_count_and_an_incomplete_spec_is_refused(pusht_meta):
     spec = EncoderSpec.of(tiny_config(pusht_meta, resnet_stages=3))
     assert EncoderSpec.from_json(json.loads(json.dumps(spec.to_json()))) == spec
     assert spec.config_fields()["resnet_stages"] == 3
-    old = {k: v for k, v in spec.to_json().items() if k != "resnet_stages"}  # written before the field
-    assert EncoderSpec.from_json(old).resnet_stages == 4
+    incomplete = {k: v for k, v in spec.to_json().items() if k != "resnet_stages"}
+    with pytest.raises(ValueError, match=r"lacks \['resnet_stages'\].*Export the encoder again"):
+        EncoderSpec.from_json(incomplete)
     assert spec.architecture() == "resnet18 (GroupNorm, 3 of 4 stages, 8 keypoints)"
 
 
