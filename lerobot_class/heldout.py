@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -203,3 +203,62 @@ def log_heldout_report(report: dict[str, Any]) -> None:
             "Held-out chunk MAE by tau_nn: %s; the lowest is at tau_nn=%g (starting %g): %s.",
             errors, best, report["tau_nn"], how,
         )  # fmt: skip
+
+
+class CheckpointHeldout:
+    """The held-out report of each checkpoint a training run saves: the bank just re-encoded against the
+    untrained encoder's figure (computed once, at the first checkpoint), both at the run's starting tau_nn so
+    that checkpoints compare, with the temperature sweep around it.
+
+    The policy hands it the bank and, the first time, a way to encode the dataset with the starting weights;
+    `log_metrics` holds the latest figures for the training log (empty under torch.distributed: only the main
+    process saves, and a metric the other ranks lack would break the tracker's reduce).
+    """
+
+    def __init__(
+        self,
+        episode_index: np.ndarray,
+        frame_index: np.ndarray,
+        *,
+        k: int,
+        tau_nn: float,
+        holdout_fraction: float,
+    ):
+        self.episode_index, self.frame_index = episode_index, frame_index
+        self.k, self.tau_nn, self.holdout_fraction = k, tau_nn, holdout_fraction
+        self.untrained: dict[str, Any] | None = None
+        self.log_metrics: dict[str, float] = {}
+
+    def report(
+        self,
+        bank_keys: Tensor,
+        bank_chunks: Tensor,
+        untrained_keys: Callable[[], Tensor] | None,
+        ema_step: int | None,
+    ) -> dict[str, Any] | None:
+        """This checkpoint's report (None, with a warning, when the dataset cannot hold episodes out)."""
+        why = heldout_skip_reason(bank_keys.shape[0], self.frame_index, self.episode_index)
+        if why is not None:
+            logger.warning("Held-out retrieval metric skipped: %s", why)
+            return None
+
+        def errors(keys: Tensor, temperatures: tuple[float, ...]) -> dict[float, dict[str, Any]]:
+            return heldout_retrieval_errors(
+                keys, bank_chunks, self.episode_index, self.k, temperatures, self.holdout_fraction
+            )
+
+        swept = errors(bank_keys, sweep_temperatures(self.tau_nn))  # holds tau_nn itself
+        if self.untrained is None and untrained_keys is not None:
+            self.untrained = errors(untrained_keys(), (self.tau_nn,))[self.tau_nn]
+        report = heldout_report(
+            swept[self.tau_nn],
+            self.untrained,
+            holdout_fraction=self.holdout_fraction,
+            k=self.k,
+            temperature=self.tau_nn,
+            ema_step=ema_step,
+            tau_sweep=tau_nn_sweep(swept),
+        )
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        self.log_metrics = {} if distributed else heldout_log_metrics(report)
+        return report

@@ -28,16 +28,7 @@ from ...atomic import write_json
 from ...data import DatasetActions, check_video_files, load_dataset_pairs, pair_inputs
 from ...encoder import EmaCopy, ObservationEncoder, training_autocast
 from ...encoder_io import load_encoder_weights
-from ...heldout import (
-    HELDOUT_FILE,
-    heldout_log_metrics,
-    heldout_report,
-    heldout_retrieval_errors,
-    heldout_skip_reason,
-    log_heldout_report,
-    sweep_temperatures,
-    tau_nn_sweep,
-)
+from ...heldout import HELDOUT_FILE, CheckpointHeldout, log_heldout_report
 from ...loss import FeatureMemory, soft_info_nce
 from ...pairs.lookup import PairLookup
 from ...retrieval import FaissBankIndex, knn_action_chunk
@@ -106,18 +97,22 @@ class ClassKnnPolicy(PreTrainedPolicy):
         self._memory = FeatureMemory(config.pair_memory_size) if config.pair_memory_size else None
         if dataset_meta is not None:
             self._prepare_pairs(dataset_meta)
-        # Held-out retrieval metric (training only): the encoder's starting weights, the untrained figure
-        # (computed at the first checkpoint) and the latest figures that `forward` reports to the log.
+        # Held-out retrieval metric (training only): the encoder's starting weights, for the untrained figure,
+        # and the report of each checkpoint, centred on the tau_nn the run starts from (even after
+        # `tau_nn_from_heldout` has set config.tau_nn to a checkpoint's best).
         self._initial_encoder_state: dict[str, Tensor] | None = None
+        self._heldout: CheckpointHeldout | None = None
         if dataset_meta is not None and config.heldout_fraction > 0:
             self._initial_encoder_state = {
                 k: v.detach().cpu().clone() for k, v in self.encoder.state_dict().items()
             }
-        self._heldout_untrained: dict[str, Any] | None = None
-        self._heldout_log: dict[str, float] = {}
-        # The temperature grid of the held-out sweep stays centred on the tau_nn the run started from,
-        # even after `tau_nn_from_heldout` has set config.tau_nn to a checkpoint's best.
-        self._tau_nn_base = config.tau_nn
+            self._heldout = CheckpointHeldout(
+                self._frames.episode_index,
+                self._frames.index,
+                k=config.k_nn,
+                tau_nn=config.tau_nn,
+                holdout_fraction=config.heldout_fraction,
+            )
         self.reset()
 
     def _state_to_action_scale(self, stats: dict[str, dict[str, Any]] | None = None) -> Tensor:
@@ -226,7 +221,11 @@ class ClassKnnPolicy(PreTrainedPolicy):
             loss, stats = soft_info_nce(z.float(), w, self.config.temperature, **memory)
         if use_memory:
             self._memory.push(z.detach().float(), torch.from_numpy(rows))
-        return loss, {"contrastive_loss": float(loss.detach()), **stats, **self._heldout_log}
+        return loss, {
+            "contrastive_loss": float(loss.detach()),
+            **stats,
+            **(self._heldout.log_metrics if self._heldout else {}),
+        }
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: EMA update; the bank is now stale."""
@@ -301,46 +300,18 @@ class ClassKnnPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------ learning signal
     def _heldout_metric(self) -> dict[str, Any] | None:
-        """Held-out kNN chunk error of the current bank and of the untrained encoder (None if off or impossible).
+        """Held-out kNN chunk error of the bank just re-encoded and of the untrained encoder (None if off).
 
-        The bank was just re-encoded from the training dataset (rows in dataset order), so the trained
-        figure and its temperature sweep cost one similarity search; the untrained one costs one extra
-        encoding pass, once. Both are at the run's starting tau_nn, so checkpoints compare.
-        """
-        frames, cfg, tau = self._frames, self.config, self._tau_nn_base
-        if self._dataset_meta is None or cfg.heldout_fraction <= 0:
+        The trained figure and its temperature sweep cost one similarity search; the untrained one an extra
+        encoding pass, once (heldout.CheckpointHeldout)."""
+        if self._heldout is None:
             return None  # built for acting (from_pretrained), or the metric is off
-        n = self.bank_keys.shape[0]
-        why = (
-            "no training dataset"
-            if frames is None
-            else heldout_skip_reason(n, frames.index, frames.episode_index)
-        )
-        if why is not None:
-            logger.warning("Held-out retrieval metric skipped: %s", why)
-            return None
-
-        def metric(keys: Tensor, temperatures: tuple[float, ...]) -> dict[float, dict[str, Any]]:
-            return heldout_retrieval_errors(
-                keys, self.bank_chunks, frames.episode_index, cfg.k_nn, temperatures, cfg.heldout_fraction
-            )
-
-        swept = metric(self.bank_keys, sweep_temperatures(tau))  # holds tau itself
-        if self._heldout_untrained is None and self._initial_encoder_state is not None:
-            self._heldout_untrained = metric(self._untrained_bank_keys(), (tau,))[tau]
-        report = heldout_report(
-            swept[tau],
-            self._heldout_untrained,  # None if heldout_fraction was 0 when the policy was built
-            holdout_fraction=cfg.heldout_fraction,
-            k=cfg.k_nn,
-            temperature=tau,
+        return self._heldout.report(
+            self.bank_keys,
+            self.bank_chunks,
+            self._untrained_bank_keys,
             ema_step=int(self.ema.step) if self.ema is not None else None,
-            tau_sweep=tau_nn_sweep(swept),
         )
-        # Only the main process saves: a metric the other ranks lack would break the tracker's reduce.
-        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
-        self._heldout_log = {} if distributed else heldout_log_metrics(report)
-        return report
 
     def _select_tau_nn(self, report: dict[str, Any]) -> None:
         """config.tau_nn := the sweep's temperature with the lowest held-out chunk error (validation, as the
