@@ -101,6 +101,34 @@ def run_entry_point(
         raise RuntimeError(f"{name} exited with {proc.returncode}; its output is in {log}: {' '.join(cmd)}")
 
 
+def lerobot_train(
+    policy_type: str,
+    name: str,
+    data: Path,
+    repo_id: str,
+    out: Path,
+    steps: int,
+    device: str,
+    args: tuple[str, ...],
+    save_freq: int | None = None,
+    log: Path | None = None,
+    threads: int | None = None,
+) -> Path:
+    """lerobot-train one `policy_type` run of `steps` into `out/name` (a fresh folder) with the flags every
+    quickstart run shares and `args`; returns its checkpoints folder. `log` and `threads` as
+    `run_entry_point` takes them."""
+    train_dir = out / name
+    if train_dir.exists():
+        shutil.rmtree(train_dir)
+    run_entry_point([
+        sys.executable, "-m", "lerobot.scripts.lerobot_train", f"--policy.type={policy_type}",
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", "--policy.push_to_hub=false",
+        f"--policy.device={device}", f"--steps={steps}", f"--save_freq={save_freq or steps}", "--num_workers=0",
+        f"--output_dir={train_dir}", f"--log_freq={max(1, steps // 10)}", *args,
+    ], log=log, threads=threads)  # fmt: skip
+    return train_dir / "checkpoints"
+
+
 def train(
     name: str,
     data: Path,
@@ -117,18 +145,14 @@ def train(
 ) -> Path:
     """lerobot-train one class_knn run into `out/name` (a fresh folder); returns its checkpoints folder.
     `log` and `threads` as `run_entry_point` takes them."""
-    train_dir = out / name
-    if train_dir.exists():
-        shutil.rmtree(train_dir)
-    run_entry_point([
-        sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_knn",
-        f"--dataset.repo_id={repo_id}", f"--dataset.root={data}", "--policy.push_to_hub=false",
-        f"--policy.pretrained_backbone_weights={backbone_weights or 'null'}", f"--policy.device={device}",
-        f"--batch_size={preset.batch_size}", f"--steps={steps}", f"--save_freq={save_freq or steps}",
-        "--num_workers=0", f"--output_dir={train_dir}", "--policy.scheduler_warmup_steps=50",
-        f"--log_freq={max(1, steps // 10)}", *preset.policy_args, *extra,
-    ], log=log, threads=threads)  # fmt: skip
-    return train_dir / "checkpoints"
+    args = (
+        f"--policy.pretrained_backbone_weights={backbone_weights or 'null'}",
+        f"--batch_size={preset.batch_size}",
+        "--policy.scheduler_warmup_steps=50",
+        *preset.policy_args,
+        *extra,
+    )
+    return lerobot_train("class_knn", name, data, repo_id, out, steps, device, args, save_freq, log, threads)
 
 
 def train_head(
@@ -142,17 +166,8 @@ def train_head(
     steps: int | None = None,
 ) -> Path:
     """lerobot-train class_mlp on `encoder` (a class_knn checkpoint) into `out/name`; returns its checkpoints."""
-    train_dir = out / name
-    if train_dir.exists():
-        shutil.rmtree(train_dir)
-    steps = steps or preset.head_steps
-    run_entry_point([
-        sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=class_mlp",
-        f"--policy.encoder_path={encoder}", f"--dataset.repo_id={repo_id}", f"--dataset.root={data}",
-        "--policy.push_to_hub=false", f"--policy.device={device}", f"--steps={steps}", f"--save_freq={steps}",
-        "--num_workers=0", f"--output_dir={train_dir}", f"--log_freq={max(1, steps // 10)}", *preset.head_args,
-    ])  # fmt: skip
-    return train_dir / "checkpoints"
+    args = (f"--policy.encoder_path={encoder}", *preset.head_args)
+    return lerobot_train("class_mlp", name, data, repo_id, out, steps or preset.head_steps, device, args)
 
 
 def evaluate(
