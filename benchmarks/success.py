@@ -8,6 +8,11 @@ the real `lerobot-eval`, and report the maximum and the final success rate (mean
 - `knn_imagenet`  kNN over the ImageNet encoder (needs the weights; skipped when they cannot be fetched)
 - `class_dp`      Diffusion Policy fine-tuned from the CLASS encoder (class_diffusion)
 - `dp`            LeRobot's Diffusion Policy from ImageNet (from random init when offline)
+- `class_mlp`     the paper's MLP head (class_mlp) fine-tuned with the CLASS encoder; its row `class_mlp_knn` is
+                  the kNN over its fine-tuned encoder (class_knn's acting settings, as the paper reports both)
+- `mlp`           the same head and encoder architecture from random init (behaviour cloning), with `mlp_knn`
+- `dp_5x`, `mlp_5x` the from-scratch heads again at 5x the head steps (the reference code trains from scratch for
+                  100 epochs against 20 after CLASS): the comparison is not against an unconverged baseline
 - `oracle`        the ceiling: the same kNN over privileged simulator state (`benchmarks/imitability.py`) on
                   the same demonstrations and the same evaluation seeds
 
@@ -17,7 +22,8 @@ demonstrations rendered flat (no shadows, no anti-aliasing) at 120x160, 3000 ste
 tau_nn 0.0025 (the lowest held-out retrieval error; `--render=stock` for the stock look), Push-T from 206
 with 6000 steps of a 3-stage trunk at batch 128 and a 4096-frame memory of earlier frames in the loss
 (`pair_memory_size`);
-50 evaluation episodes for the final checkpoint, Diffusion Policy trained for the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
+50 evaluation episodes for the final checkpoint, every parametric head (class_dp, dp, class_mlp, mlp) trained for the same
+number of steps: those Diffusion Policy fits in the wall-clock time CLASS took) and `gpu-full` (the paper's settings on one
 GPU: 50 evaluation episodes, 3 seeds, all tasks). `--tiny` is a smoke configuration for tests. Writes
 `results.csv`, `results.md` and `success_vs_step.png` into `--out-dir`.
 """
@@ -37,6 +43,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from lerobot_class.policies.class_mlp.configuration_class_mlp import ENCODER_FIELDS
 from lerobot_class.quickstart import PRESETS
 
 logger = logging.getLogger("benchmarks.success")
@@ -110,7 +117,14 @@ TASKS = {
 # fresh camera path or colours per episode, evaluated on seeds whose draws were never recorded.
 HETEROGENEOUS = {"pusht": "pusht_rand_color", "aloha": "aloha_dyn_cam", "fetch_push": "fetch_push_dyn_cam"}
 SETTINGS = ("fixed", "heterogeneous", "both")
-ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "oracle")
+ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "class_mlp", "mlp", "dp_5x", "mlp_5x",
+               "oracle")  # fmt: skip
+# Parametric heads: all train for the same head steps (x FROM_SCRATCH_FACTOR for the `_5x` rows).
+PARAMETRIC = ("class_dp", "dp", "class_mlp", "mlp", "dp_5x", "mlp_5x")
+FROM_SCRATCH_FACTOR = 5
+# The rows of the table, in order: each class_mlp-type run also gives the kNN over its fine-tuned encoder.
+ROW_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "dp_5x", "class_mlp", "class_mlp_knn",
+               "mlp", "mlp_knn", "mlp_5x", "mlp_5x_knn", "oracle")  # fmt: skip
 # Push-T recording driver -> the imitability benchmark's expert of the same demonstrations.
 ORACLE_EXPERT = {"expert": "smooth", "smooth": "smooth", "planner": "planner", "feedback": "feedback"}
 
@@ -254,8 +268,11 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
                encoder: Path | None, weights: str) -> list[str]:  # fmt: skip
     family = _family(task)
     hetero = task != family
-    steps = scale.dp_steps if method in ("dp", "class_dp") else scale.steps
-    if method in ("knn_random", "knn_imagenet"):
+    base = method.removesuffix("_5x")
+    steps = scale.steps
+    if method in PARAMETRIC:
+        steps = scale.dp_steps * (FROM_SCRATCH_FACTOR if method != base else 1)
+    if method in ("knn_random", "knn_imagenet", "knn_head"):
         steps = 1
     save_freq = max(
         1, -(-steps // scale.evals)
@@ -277,6 +294,8 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
             args[-1] = f"--policy.pretrained_backbone_weights={weights}"
         if method != "class_knn":
             args.append("--policy.optimizer_lr=0")  # the encoder never moves: kNN on the initial encoder
+        if method == "knn_head":  # ... which is a head's fine-tuned encoder
+            args.append(f"--policy.encoder_path={encoder}")
         if image := scale.image_for(family):
             args.append(f"--policy.resize_shape=[{image[0]},{image[1]}]")
         args += scale.knn_args.get(family, ())
@@ -284,6 +303,18 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
             args.append(f"--policy.k_nn={scale.k_nn[family]}")
         if scale.steps < 500:
             args.append(f"--policy.scheduler_warmup_steps={max(1, scale.steps // 10)}")
+    elif base in ("class_mlp", "mlp"):
+        args = ["--policy.type=class_mlp", f"--policy.scheduler_warmup_steps={min(500, max(1, steps // 8))}"]
+        if base == "class_mlp":  # the encoder's architecture and image size come from its spec
+            args.append(f"--policy.encoder_path={encoder}")
+        else:  # class_knn's encoder architecture, from random init; a from-scratch encoder learns at the head's rate
+            args += ["--policy.encoder_lr=1e-4", f"--policy.pretrained_backbone_weights={weights}",
+                     f"--policy.spatial_softmax_num_keypoints={scale.keypoints}"]  # fmt: skip
+            args += [a for a in scale.knn_args.get(family, ()) if _flag_name(a) in ENCODER_FIELDS]
+            if image := scale.image_for(family):
+                args.append(f"--policy.resize_shape=[{image[0]},{image[1]}]")
+        if scale.dp_down_dims:
+            args.append(f"--policy.down_dims=[{','.join(map(str, scale.dp_down_dims))}]")
     else:
         args = [f"--policy.num_inference_steps={scale.dp_inference_steps}"]
         if method == "class_dp":
@@ -301,6 +332,11 @@ def train_args(method: str, task: str, scale: Scale, seed: int, repo_id: str, ro
         if scale.dp_down_dims:
             args.append(f"--policy.down_dims=[{','.join(map(str, scale.dp_down_dims))}]")
     return [str(BIN / "lerobot-train"), *args, *common]
+
+
+def _flag_name(flag: str) -> str:
+    """`--policy.resnet_stages=2` -> `resnet_stages`."""
+    return flag.split("=", 1)[0].removeprefix("--policy.")
 
 
 def env_flags(task: str, scale: Scale) -> list[str]:
@@ -324,6 +360,22 @@ def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Pat
     ], log)  # fmt: skip
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     return float(overall["pc_success"]), float(overall["avg_max_reward"])
+
+
+def head_knn(name: str, head_ckpt: Path, task: str, scale: Scale, seed: int, repo_id: str, root: Path, out: Path,
+             log: Path, weights: str, fields: dict) -> dict:  # fmt: skip
+    """The row of the kNN over a head's fine-tuned encoder: class_knn's acting settings and bank over the
+    training dataset, the encoder the head's final checkpoint (`lerobot-train` at lr 0, as knn_random)."""
+    run_dir = out / "runs" / f"{task}-{name}-s{seed}"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    encoder = head_ckpt / "pretrained_model"
+    run(train_args("knn_head", task, scale, seed, repo_id, root, run_dir, encoder, weights), log)
+    knn = run_dir / "checkpoints" / "last" / "pretrained_model"
+    succ, reward = evaluate(knn, task, scale, seed, run_dir / f"eval_{head_ckpt.name}", log)
+    note = fields["note"] + "kNN over its fine-tuned encoder"
+    return {"task": task, "method": name, "seed": seed, "step": int(head_ckpt.name), "success": succ,
+            "max_reward": reward, **fields, "note": note}  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -408,40 +460,55 @@ def main(argv: list[str] | None = None) -> int:
         t_task = time.time()
         repo_id, root = dataset_for(task, scale, out, args.mirror)
         for seed in scale.seeds:
-            encoder, knn_seconds = None, args.dp_seconds
+            encoder, knn_seconds, knn_train_s, head_steps = None, args.dp_seconds, 0.0, None
             for method in scale.methods:
                 if method == "oracle":
                     succ, reward = oracle(task, scale, seed, args.mirror)
                     note = "state keys (imitability.py)" + ("; mirror twins" if args.mirror else "")
                     rows.append({"task": task, "method": method, "seed": seed, "step": 0, "success": succ,
-                                 "max_reward": reward, "note": note})  # fmt: skip
+                                 "max_reward": reward, "train_min": 0.0, "note": note})  # fmt: skip
                     write_outputs(rows, scale, out, time.time() - t0)
                     continue
                 if method == "knn_imagenet" and weights == "null":
                     logger.info("skipping knn_imagenet: ImageNet weights cannot be fetched here")
                     rows.append({"task": task, "method": method, "seed": seed, "step": None, "success": None,
-                                 "max_reward": None, "note": "ImageNet weights unavailable"})  # fmt: skip
+                                 "max_reward": None, "train_min": None, "note": "ImageNet weights unavailable"})  # fmt: skip
                     continue
                 run_dir = out / "runs" / f"{task}-{method}-s{seed}"
                 if run_dir.exists():
                     shutil.rmtree(run_dir)
-                if method == "class_dp":
-                    if encoder is None:
-                        raise RuntimeError("class_dp needs class_knn earlier in --methods (its encoder).")
+                on_class = method in ("class_dp", "class_mlp")
+                if on_class and encoder is None:
+                    raise RuntimeError(f"{method} needs class_knn earlier in --methods (its encoder).")
                 run_scale, note = scale, ("mirror twins; " if args.mirror else "")
-                if method == "dp" and scale.dp_equal_time:
-                    if knn_seconds is None:
-                        raise RuntimeError("dp at equal wall-clock needs class_knn earlier in --methods "
-                                           "(or --dp-seconds).")  # fmt: skip
-                    steps = dp_steps_for(knn_seconds, task, scale, seed, repo_id, root, out, weights)
-                    run_scale = replace(scale, dp_steps=steps)
-                    note += f"{steps} steps in {knn_seconds / 60:.0f} min; "
-                if method == "dp" and weights == "null":
+                if method in PARAMETRIC:
+                    if (
+                        head_steps is None
+                    ):  # every head the same steps: DP's at equal wall clock, or the scale's
+                        head_steps = scale.dp_steps
+                        if scale.dp_equal_time:
+                            if knn_seconds is None:
+                                raise RuntimeError(f"{method} at DP's equal wall-clock steps needs class_knn earlier "
+                                                   "in --methods (or --dp-seconds).")  # fmt: skip
+                            head_steps = dp_steps_for(
+                                knn_seconds, task, scale, seed, repo_id, root, out, weights
+                            )
+                    run_scale = replace(scale, dp_steps=head_steps)
+                    steps = head_steps * (FROM_SCRATCH_FACTOR if method.endswith("_5x") else 1)
+                    note += f"{steps} head steps" + (
+                        f" (DP's in {knn_seconds / 60:.0f} min); " if scale.dp_equal_time else "; "
+                    )
+                if method.startswith("dp") and weights == "null":
                     note += "random init (ImageNet unavailable)"
                 t_train = time.time()
                 run(train_args(method, task, run_scale, seed, repo_id, root, run_dir, encoder, weights), log)
-                if method == "class_knn" and args.dp_seconds is None:
-                    knn_seconds = time.time() - t_train
+                train_s = time.time() - t_train
+                if method == "class_knn":
+                    knn_train_s = train_s
+                    if args.dp_seconds is None:
+                        knn_seconds = train_s
+                # A CLASS head's wall clock includes the CLASS pretraining it starts from.
+                train_min = (train_s + (knn_train_s if on_class else 0.0)) / 60
                 ckpts = sorted(p for p in (run_dir / "checkpoints").iterdir() if p.name != "last")
                 for ck in ckpts:
                     final = ck == ckpts[-1]
@@ -450,11 +517,15 @@ def main(argv: list[str] | None = None) -> int:
                         ck / "pretrained_model", task, scale, seed, run_dir / f"eval_{ck.name}", log, episodes
                     )
                     rows.append({"task": task, "method": method, "seed": seed, "step": int(ck.name),
-                                 "success": succ, "max_reward": reward, "note": note})  # fmt: skip
+                                 "success": succ, "max_reward": reward, "train_min": train_min,
+                                 "note": note})  # fmt: skip
                 if method == "class_knn":
                     from lerobot_class.export import export_encoder
 
                     encoder = export_encoder(ckpts[-1] / "pretrained_model", run_dir / "encoder")
+                if method.removesuffix("_5x") in ("class_mlp", "mlp"):
+                    rows.append(head_knn(f"{method}_knn", ckpts[-1], task, scale, seed, repo_id, root, out, log,
+                                         weights, {"train_min": train_min, "note": note}))  # fmt: skip
                 write_outputs(rows, scale, out, time.time() - t0)  # a cut run keeps what it measured
         task_minutes[task] = (time.time() - t_task) / 60
         logger.info("%s took %.1f min", task, task_minutes[task])
@@ -466,20 +537,21 @@ def main(argv: list[str] | None = None) -> int:
 def summarize(rows: list[dict]) -> list[dict]:
     """Per task x method: max over evaluation points and final value, each averaged over seeds."""
     out = []
-    keys = sorted({(r["task"], r["method"]) for r in rows}, key=lambda k: (k[0], ALL_METHODS.index(k[1])))
+    keys = sorted({(r["task"], r["method"]) for r in rows}, key=lambda k: (k[0], ROW_METHODS.index(k[1])))
     for task, method in keys:
         rs = [r for r in rows if r["task"] == task and r["method"] == method]
         if all(r["success"] is None for r in rs):
             out.append({"task": task, "method": method, "max": None, "final": None, "reward": None,
-                        "note": rs[0]["note"]})  # fmt: skip
+                        "train_min": None, "note": rs[0]["note"]})  # fmt: skip
             continue
         seeds = sorted({r["seed"] for r in rs})
         per_seed = [[r for r in rs if r["seed"] == s] for s in seeds]
         mx = sum(max(r["success"] for r in p) for p in per_seed) / len(seeds)
         final = sum(max(p, key=lambda r: r["step"])["success"] for p in per_seed) / len(seeds)
         reward = sum(max(p, key=lambda r: r["step"])["max_reward"] for p in per_seed) / len(seeds)
+        train_min = sum(float(p[0].get("train_min") or 0.0) for p in per_seed) / len(seeds)
         out.append({"task": task, "method": method, "max": mx, "final": final, "reward": reward,
-                    "note": rs[0]["note"], "seeds": len(seeds)})  # fmt: skip
+                    "train_min": train_min, "note": rs[0]["note"], "seeds": len(seeds)})  # fmt: skip
     return out
 
 
@@ -488,7 +560,7 @@ def write_outputs(
 ) -> None:
     with (out / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(
-            f, fieldnames=["task", "method", "seed", "step", "success", "max_reward", "note"]
+            f, fieldnames=["task", "method", "seed", "step", "success", "max_reward", "train_min", "note"]
         )
         writer.writeheader()
         writer.writerows(rows)
@@ -505,14 +577,15 @@ def write_outputs(
             else "."
         ),
         "",
-        "| task | method | success max | success final | final max reward | note |",
-        "|---|---|---:|---:|---:|---|",
+        "| task | method | success max | success final | final max reward | train min | note |",
+        "|---|---|---:|---:|---:|---:|---|",
     ]
     for s in summary:
         fmt = lambda v: "n/a" if v is None else f"{v:.1f}"  # noqa: E731
         reward = "n/a" if s["reward"] is None else f"{s['reward']:.3f}"
         lines.append(
-            f"| {s['task']} | {s['method']} | {fmt(s['max'])} | {fmt(s['final'])} | {reward} | {s['note']} |"
+            f"| {s['task']} | {s['method']} | {fmt(s['max'])} | {fmt(s['final'])} | {reward} | "
+            f"{fmt(s['train_min'])} | {s['note']} |"
         )
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot(rows, out / "success_vs_step.png")
@@ -527,7 +600,7 @@ def plot(rows: list[dict], path: Path) -> None:
     tasks = sorted({r["task"] for r in rows})
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.5), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
-        for method in ALL_METHODS:
+        for method in ROW_METHODS:
             if method == "oracle":  # one number, no training steps: a line
                 for r in rows:
                     if r["task"] == task and r["method"] == method:

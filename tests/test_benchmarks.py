@@ -130,19 +130,58 @@ def test_success_setting_runs_each_task_as_its_variant():
     assert success.env_flags("fetch_push_dyn_cam", scale) == ["--env.type=fetch_push_dyn_cam"]
 
 
+def test_success_parametric_rows_share_head_steps_and_the_scratch_twin_has_class_knn_architecture():
+    """class_mlp / mlp / dp train for the scale's head steps (5x for the `_5x` rows); mlp builds class_knn's encoder
+    architecture (the scale's encoder flags, not its acting ones) from random init; class_mlp takes the encoder."""
+    success = _success_module()
+    scale = success.scale_from_args(success.build_parser().parse_args(["--scale=cpu", "--tasks", "aloha"]))
+    scale = dataclasses.replace(scale.for_family("aloha"), dp_steps=40)
+    args = {m: success.train_args(m, "aloha", scale, 0, "r", ROOT, ROOT, Path("enc"), "null")
+            for m in ("class_mlp", "mlp", "mlp_5x", "dp", "dp_5x", "class_dp")}  # fmt: skip
+    for method, expected in (("class_mlp", 40), ("mlp", 40), ("dp", 40), ("class_dp", 40), ("mlp_5x", 200),
+                             ("dp_5x", 200)):  # fmt: skip
+        assert f"--steps={expected}" in args[method], method
+    assert "--policy.encoder_path=enc" in args["class_mlp"] and "--policy.type=class_mlp" in args["class_mlp"]
+    mlp = args["mlp"]
+    assert not any(a.startswith("--policy.encoder_path") for a in mlp)
+    assert "--policy.resnet_stages=2" in mlp and "--policy.resize_shape=[72,96]" in mlp
+    assert "--policy.use_state_in_keys=false" not in mlp  # an acting flag of class_knn, not an encoder field
+    assert "--policy.type=diffusion" in args["dp_5x"]
+
+
 @pytest.mark.slow
 def test_success_benchmark_tiny_heterogeneous(tmp_path):
     """`--setting heterogeneous` end to end at the tiny size: recorded in Rand-Color, evaluated in its env."""
     out = tmp_path / "success"
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "success.py"), "--tiny", "--setting",
-                           "heterogeneous", "--methods", "class_knn", "oracle", f"--out-dir={out}"],
+                           "heterogeneous", "--methods", "class_knn", "class_mlp", "oracle", f"--out-dir={out}"],
                           capture_output=True, text=True, timeout=1200)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert {(r["task"], r["method"]) for r in rows} == {
         ("pusht_rand_color", "class_knn"),
+        ("pusht_rand_color", "class_mlp"),
+        ("pusht_rand_color", "class_mlp_knn"),
         ("pusht_rand_color", "oracle"),
     }
+    # The parametric head starts from this run's CLASS encoder, and its kNN row from the head's fine-tuned one.
+    runs = out / "runs"
+    head = json.loads(
+        (runs / "pusht_rand_color-class_mlp-s0/checkpoints/last/pretrained_model/config.json").read_text()
+    )
+    assert head["type"] == "class_mlp" and head["encoder_path"] == str(
+        runs / "pusht_rand_color-class_knn-s0/encoder"
+    )
+    knn = json.loads(
+        (runs / "pusht_rand_color-class_mlp_knn-s0/checkpoints/last/pretrained_model/config.json").read_text()
+    )
+    assert knn["type"] == "class_knn" and knn["optimizer_lr"] == 0
+    assert knn["encoder_path"] == str(
+        runs / "pusht_rand_color-class_mlp-s0/checkpoints/000002/pretrained_model"
+    )
+    by_method = {r["method"]: r for r in rows}
+    assert float(by_method["class_mlp"]["train_min"]) > float(by_method["class_knn"]["train_min"]) > 0
+    assert "2 head steps" in by_method["class_mlp"]["note"]
     sidecar = json.loads((out / "datasets" / "pusht_rand_color" / "meta" / "class_record.json").read_text())
     assert sidecar["variant"] == "rand_color"
     (eval_dir,) = (out / "runs" / "pusht_rand_color-class_knn-s0").glob("eval_*")
