@@ -3,6 +3,7 @@
     python docs/gen_config_reference.py          # rewrites docs/configuration.md
 
 For each policy type the plugin registers (class_knn, class_diffusion, and class_mlp once its module exists),
+and for the plugin's own config base classes (the encoder's fields, shared by class_knn and class_mlp),
 the table lists the fields the config class declares itself: name, type, default and the entry of the class
 docstring that names the field (`name: text`, or `a, b: text` for several fields, indented under a section
 line such as `Encoder:`). A field without an entry is listed with an empty description. Inherited fields
@@ -131,7 +132,7 @@ def _code(text: str) -> str:
     return f"`{_cell(text)}`" if text else ""
 
 
-def render_config(policy_type: str, cls: type) -> str:
+def render_config(title: str, cls: type) -> str:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     own = [name for name in inspect.get_annotations(cls) if name in fields]
     summary, entries = docstring_entries(cls)
@@ -141,7 +142,7 @@ def render_config(policy_type: str, cls: type) -> str:
             described[name] = (section, text)
     order = [name for _, name, _ in entries if name in described]
     order = list(dict.fromkeys(order)) + [name for name in own if name not in described]
-    lines = [f"## `{policy_type}`", "", f"`{cls.__module__}.{cls.__qualname__}`. {summary}".rstrip()]
+    lines = [f"## {title}", "", f"`{cls.__module__}.{cls.__qualname__}`. {summary}".rstrip()]
     section = None
     for name in order:
         this = described.get(name, ("Not in the docstring", ""))[0]
@@ -174,9 +175,22 @@ def render() -> str:
         "not edit it by hand: `tests/test_docs.py` checks that it is current. Every field is a flag of",
         "`lerobot-train` and `lerobot-eval`: `--policy.<field>=<value>` (`null`, `true` / `false`, `[64,64]`).",
     ]
-    for policy_type, cls in policy_configs().items():
-        parts += ["", render_config(policy_type, cls)]
+    configs = policy_configs()
+    for policy_type, cls in configs.items():
+        parts += ["", render_config(f"`{policy_type}`", cls)]
+    for base in shared_bases(configs.values()):
+        parts += ["", render_config(f"Shared by several types: `{base.__name__}`", base)]
     return "\n".join(parts) + "\n"
+
+
+def shared_bases(classes) -> list[type]:
+    """The plugin's own config base classes (e.g. the encoder's fields), each documented once."""
+    seen: dict[type, None] = {}
+    for cls in classes:
+        for base in cls.__mro__[1:]:
+            if base.__module__.startswith("lerobot_class") and dataclasses.is_dataclass(base):
+                seen[base] = None
+    return list(seen)
 
 
 def main() -> None:

@@ -61,11 +61,53 @@ NORMALIZATION = {
 }
 
 
+@dataclass
+class ClassEncoderConfig(PreTrainedConfig):
+    """The CLASS encoder's fields, declared once for the policy types built on it (class_knn, class_mlp).
+
+    Encoder:
+        vision_backbone: a torchvision ResNet ("resnet18" in the paper).
+        resnet_stages: residual stages of the backbone kept (4: the whole trunk, stride 32, the paper's; 3 drops
+            the last: stride 16, a 2x finer keypoint grid at small CPU image sizes, and a cheaper step).
+        pretrained_backbone_weights: torchvision weights to start from (None: random initialisation).
+        use_group_norm: GroupNorm instead of BatchNorm in the backbone (the paper's choice; batch-free).
+        spatial_softmax_num_keypoints: keypoints of the spatial softmax (2 features each, per camera).
+        projection_dim: a learnt linear map from each camera's keypoint coordinates to `projection_dim`
+            features, z (0: z is the keypoints themselves, as in the paper). Cosine retrieval over raw
+            keypoints compares where things are in the image; the map can also express where they are
+            relative to each other (a block to the gripper, a goal to the block), which the loss can then
+            learn from the actions. 2 * spatial_softmax_num_keypoints loads into Diffusion Policy's `out`.
+        resize_shape: (H, W) every camera is resized to before cropping (None: the dataset's size), e.g. a
+            64x64 CPU preset.
+        crop_ratio: side of the random (training) / center (acting) crop, as a fraction of the image.
+        crop_shape: (H, W) of the crop; overrides `crop_ratio`.
+        noise_std: std of the Gaussian noise added in training, in normalised pixel units.
+        state_hidden_dim, state_feature_dim: the MLP over `observation.state` used when there is no camera.
+        encoder_path: start the encoder from a CLASS encoder: an exported folder (`lerobot-class export`), a Hub
+            repo id, or a class_knn / class_mlp checkpoint's `pretrained_model` folder (None: from
+            `pretrained_backbone_weights`).
+    """
+
+    vision_backbone: str = "resnet18"
+    resnet_stages: int = 4
+    pretrained_backbone_weights: str | None = "ResNet18_Weights.IMAGENET1K_V1"
+    use_group_norm: bool = True
+    spatial_softmax_num_keypoints: int = 32
+    projection_dim: int = 0
+    resize_shape: tuple[int, int] | None = None
+    crop_ratio: float = 0.9
+    crop_shape: tuple[int, int] | None = None
+    noise_std: float = 0.05
+    state_hidden_dim: int = 256
+    state_feature_dim: int = 64
+    encoder_path: str | None = None
+
+
 @PreTrainedConfig.register_subclass("class_knn")
 @dataclass
-class ClassKnnConfig(PreTrainedConfig):
-    """CLASS with non-parametric (kNN) evaluation. Every field, by stage (LeRobot's own fields, e.g. `device`,
-    `use_amp`, `push_to_hub`, `repo_id`, are documented on `PreTrainedConfig`):
+class ClassKnnConfig(ClassEncoderConfig):
+    """CLASS with non-parametric (kNN) evaluation. Every field, by stage (the encoder's are documented on
+    `ClassEncoderConfig`, LeRobot's own, e.g. `device`, `use_amp`, `push_to_hub`, `repo_id`, on `PreTrainedConfig`):
 
     Acting:
         n_obs_steps: observations per decision; CLASS encodes the current frame only (1).
@@ -89,25 +131,6 @@ class ClassKnnConfig(PreTrainedConfig):
             batch as extra positives and negatives of the loss (0: the batch alone, as the paper); lets a
             tight pair_quantile give most anchors a positive at a small batch. Needs a cache (not "online").
             Per process and not checkpointed: a resumed run refills it within pair_memory_size / batch steps.
-    Encoder:
-        vision_backbone: a torchvision ResNet ("resnet18" in the paper).
-        resnet_stages: residual stages of the backbone kept (4: the whole trunk, stride 32, the paper's; 3 drops
-            the last: stride 16, a 2x finer keypoint grid at small CPU image sizes, and a cheaper step).
-        pretrained_backbone_weights: torchvision weights to start from (None: random initialisation).
-        use_group_norm: GroupNorm instead of BatchNorm in the backbone (the paper's choice; batch-free).
-        spatial_softmax_num_keypoints: keypoints of the spatial softmax (2 features each, per camera).
-        projection_dim: a learnt linear map from each camera's keypoint coordinates to `projection_dim`
-            features, z (0: z is the keypoints themselves, as in the paper). Cosine retrieval over raw
-            keypoints compares where things are in the image; the map can also express where they are
-            relative to each other (a block to the gripper, a goal to the block), which the loss can then
-            learn from the actions. 2 * spatial_softmax_num_keypoints loads into Diffusion Policy's `out`.
-        resize_shape: (H, W) every camera is resized to before cropping (None: the dataset's size), e.g. a
-            64x64 CPU preset.
-        crop_ratio: side of the random (training) / center (acting) crop, as a fraction of the image.
-        crop_shape: (H, W) of the crop; overrides `crop_ratio`.
-        noise_std: std of the Gaussian noise added in training, in normalised pixel units.
-        state_hidden_dim, state_feature_dim: the MLP over `observation.state` used when there is no camera.
-        encoder_path: start from an exported CLASS encoder (a local folder or a Hub repo id).
     Pretraining (soft InfoNCE, LARS + cosine schedule, EMA of the encoder):
         temperature: InfoNCE temperature (0.05).
         optimizer_lr, optimizer_momentum, optimizer_weight_decay, optimizer_grad_clip_norm: LARS preset.
@@ -155,21 +178,6 @@ class ClassKnnConfig(PreTrainedConfig):
     pair_cache_dir: str | None = None
     online_sample_size: int = 2048
     pair_memory_size: int = 0
-
-    # Encoder.
-    vision_backbone: str = "resnet18"
-    resnet_stages: int = 4
-    pretrained_backbone_weights: str | None = "ResNet18_Weights.IMAGENET1K_V1"
-    use_group_norm: bool = True
-    spatial_softmax_num_keypoints: int = 32
-    projection_dim: int = 0
-    resize_shape: tuple[int, int] | None = None
-    crop_ratio: float = 0.9
-    crop_shape: tuple[int, int] | None = None
-    noise_std: float = 0.05
-    state_hidden_dim: int = 256
-    state_feature_dim: int = 64
-    encoder_path: str | None = None
 
     # Pretraining.
     temperature: float = 0.05

@@ -11,29 +11,26 @@ reference code `CLASS/model/unet1d.py`, Unet1D). Defaults are the paper's shared
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
-from ..class_knn.configuration_class_knn import NORMALIZATION, ClassKnnConfig
+from ..class_knn.configuration_class_knn import NORMALIZATION, ClassEncoderConfig, ClassKnnConfig
 
 # The fields of the CLASS encoder: `encoder_config()` hands them to the class_knn encoder code; an
 # `encoder_path`'s spec overwrites those of its architecture and image size (EncoderSpec.config_fields()).
-ENCODER_FIELDS = (
-    "vision_backbone", "resnet_stages", "pretrained_backbone_weights", "use_group_norm",
-    "spatial_softmax_num_keypoints", "projection_dim", "resize_shape", "crop_ratio", "crop_shape", "noise_std",
-    "state_hidden_dim", "state_feature_dim", "encoder_path",
-)  # fmt: skip
+ENCODER_FIELDS = tuple(inspect.get_annotations(ClassEncoderConfig))
 
 
 @PreTrainedConfig.register_subclass("class_mlp")
 @dataclass
-class ClassMlpConfig(PreTrainedConfig):
+class ClassMlpConfig(ClassEncoderConfig):
     """A CLASS encoder (ResNet + GroupNorm + spatial softmax; or an MLP on the state without cameras) feeding a
-    U-Net that regresses the action chunk in one pass. Every field (LeRobot's own, e.g. `device`, `use_amp`,
-    `push_to_hub`, are documented on `PreTrainedConfig`):
+    U-Net that regresses the action chunk in one pass. Every field (the encoder's are documented on
+    `ClassEncoderConfig`, LeRobot's own, e.g. `device`, `use_amp`, `push_to_hub`, on `PreTrainedConfig`):
 
     Acting:
         n_obs_steps: observations per decision; the CLASS encoder reads the current frame only (1).
@@ -48,22 +45,14 @@ class ClassMlpConfig(PreTrainedConfig):
             the embedding is only a learned bias of the FiLM conditioning (the reference has none): kept small.
         do_mask_loss_for_padding: leave out of the loss the actions LeRobot pads past an episode's end
             (`action_is_pad`), as Diffusion Policy does.
-    Encoder (the class_knn encoder's fields, same meaning; an `encoder_path` overwrites the architecture and
-    image-size ones with its own):
-        encoder_path: start the encoder from a CLASS encoder: an exported folder (`lerobot-class export`), a Hub
-            repo id, or a class_knn / class_mlp checkpoint's `pretrained_model` folder. None: the encoder
-            starts from `pretrained_backbone_weights` (behaviour cloning without CLASS pretraining).
+    Encoder (ClassEncoderConfig's fields; an `encoder_path`'s architecture and image size overwrite those):
         freeze_encoder: keep the encoder's weights fixed (no gradient, no optimizer group, eval mode, centre
             crop, no noise) and compute each training frame's features once, cached in memory by the batch's
             frame `index`; only the head trains. Assumes a frame's image is the same every time it is drawn
             (no `--dataset.image_transforms`).
-        vision_backbone, resnet_stages, pretrained_backbone_weights, use_group_norm,
-        spatial_softmax_num_keypoints, projection_dim: the encoder's architecture (see ClassKnnConfig).
-            pretrained_backbone_weights defaults to None (random initialisation) here; the paper's "ImageNet"
-            baselines use "ResNet18_Weights.IMAGENET1K_V1".
-        resize_shape, crop_ratio, crop_shape: image resize and (random in training, centre otherwise) crop.
-        noise_std: std of the Gaussian pixel noise of the fine-tuning augmentation (class_knn's).
-        state_hidden_dim, state_feature_dim: the state MLP used as the encoder when there is no camera.
+        pretrained_backbone_weights: None (random initialisation) here, so that the encoder without an
+            `encoder_path` is behaviour cloning from scratch; the paper's "ImageNet" baselines use
+            "ResNet18_Weights.IMAGENET1K_V1".
     Optimisation (two AdamW parameter groups; the cosine schedule scales both):
         optimizer_lr: the head's learning rate (1e-4).
         encoder_lr: the encoder's learning rate (1e-5: a lower rate keeps the pretrained representation).
@@ -88,21 +77,9 @@ class ClassMlpConfig(PreTrainedConfig):
     diffusion_step_embed_dim: int = 16
     do_mask_loss_for_padding: bool = True
 
-    # Encoder.
-    encoder_path: str | None = None
+    # Encoder (the rest: ClassEncoderConfig).
     freeze_encoder: bool = False
-    vision_backbone: str = "resnet18"
-    resnet_stages: int = 4
     pretrained_backbone_weights: str | None = None
-    use_group_norm: bool = True
-    spatial_softmax_num_keypoints: int = 32
-    projection_dim: int = 0
-    resize_shape: tuple[int, int] | None = None
-    crop_ratio: float = 0.9
-    crop_shape: tuple[int, int] | None = None
-    noise_std: float = 0.05
-    state_hidden_dim: int = 256
-    state_feature_dim: int = 64
 
     # Optimisation.
     optimizer_lr: float = 1e-4
