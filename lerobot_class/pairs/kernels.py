@@ -592,6 +592,15 @@ def _direct_dtw(ft, r, lo, hi, i, j, t, x, dm, rest, prev, cur, idx):
     return d if d <= t else np.inf
 
 
+@njit(cache=True)
+def _direct_scratch(h, n_ch):
+    """The scratch buffers of `_direct_dtw`, allocated once per chunk of pairs (not once per pair)."""
+    rest = np.empty(h + 1)
+    rest[h] = 0.0
+    idx = np.arange(h).astype(np.uint64)
+    return np.empty((h, n_ch)), np.empty(h * h), rest, np.empty(h), np.empty(h), idx
+
+
 @njit(cache=True, parallel=True)
 def _pairs_dtw(ft, r, lo, hi, pi, pj, t):
     """DTW of the listed pairs (inf when > t), in chunks so buffers are allocated once per chunk."""
@@ -600,13 +609,7 @@ def _pairs_dtw(ft, r, lo, hi, pi, pj, t):
     out = np.empty(n_pairs)
     chunk = 1024
     for b in prange((n_pairs + chunk - 1) // chunk):
-        x = np.empty((h, ft.shape[0]))
-        dm = np.empty(h * h)
-        rest = np.empty(h + 1)
-        rest[h] = 0.0
-        prev = np.empty(h)
-        cur = np.empty(h)
-        idx = np.arange(h).astype(np.uint64)
+        x, dm, rest, prev, cur, idx = _direct_scratch(h, ft.shape[0])
         for k in range(b * chunk, min((b + 1) * chunk, n_pairs)):
             out[k] = _direct_dtw(ft, r, lo, hi, pi[k], pj[k], t, x, dm, rest, prev, cur, idx)
     return out
@@ -620,13 +623,7 @@ def _row_dtw(ft, r, lo, hi, i, t):
     out = np.empty(n)
     chunk = 4096
     for b in prange((n + chunk - 1) // chunk):
-        x = np.empty((h, ft.shape[0]))
-        dm = np.empty(h * h)
-        rest = np.empty(h + 1)
-        rest[h] = 0.0
-        prev = np.empty(h)
-        cur = np.empty(h)
-        idx = np.arange(h).astype(np.uint64)
+        x, dm, rest, prev, cur, idx = _direct_scratch(h, ft.shape[0])
         for j in range(b * chunk, min((b + 1) * chunk, n)):
             out[j] = np.inf if j == i else _direct_dtw(ft, r, lo, hi, i, j, t, x, dm, rest, prev, cur, idx)
     return out
