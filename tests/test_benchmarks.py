@@ -242,7 +242,7 @@ def test_success_benchmark_tiny(tmp_path):
         ("bank_build.py", ["| in-memory gather |", "Both banks are equal"]),
         ("fetch_render.py", ["| no anti-aliasing (multisamples=0) |", "states identical step for step"]),
         ("first_build.py", ["same pairs: True", "| before |", "| now |"]),
-        ("inference.py", ["| 2,000 | exact |", "Diffusion Policy"]),
+        ("latency.py", ["| class_knn | exact | 2,500 |", "| class_knn | faiss | 10,000 |", "| diffusion |"]),
         ("pair_cache.py", ["speed-up", "recall"]),
         (
             "record_speed.py",
