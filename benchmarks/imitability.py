@@ -268,7 +268,50 @@ class FetchPushTask(StateTask):
         return np.asarray(self.expert.act(self.env), dtype=np.float64)
 
 
+class MetaWorldTask(StateTask):
+    """LeRobot's MetaWorld tasks without rendering; one bank over all of them. Key: MetaWorld's 39-D state (hand,
+    gripper, object poses, the previous frame's, goal) and a one-hot of the task (the scene tells the image
+    methods which task they are in). Episode seed s runs task s % n, as the recorder does; `eval_task` pins one.
+    The expert is MetaWorld's scripted policy of the task (a function of the state: it labels any state).
+    """
+
+    name, max_steps = "metaworld", 500
+    markov_expert = True
+
+    def __init__(self, tasks: str):
+        from lerobot_class.envs.metaworld_fast import FastMetaworldEnv, resolve_tasks
+
+        self.tasks = resolve_tasks(tasks.removeprefix("metaworld/"))
+        self.name = "metaworld/" + ",".join(self.tasks)
+        self.envs = [FastMetaworldEnv(t) for t in self.tasks]
+        for env in self.envs:
+            env._ensure_env()  # LeRobot's MT1 setup; only its physics is stepped here (no frame is rendered)
+        self.eval_task: str | None = None
+        self.index, self.obs = 0, np.zeros(39)
+
+    def _key(self) -> np.ndarray:
+        return np.concatenate([self.obs, np.eye(len(self.tasks))[self.index]])
+
+    def reset(self, seed: int) -> np.ndarray:
+        self.index = self.tasks.index(self.eval_task) if self.eval_task else seed % len(self.tasks)
+        sim = self.envs[self.index]._env
+        sim.seed(seed)  # as LeRobot's MetaworldEnv.reset seeds it
+        self.obs, _ = sim.reset(seed=seed)
+        return self._key()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.obs, _, _, _, info = self.envs[self.index]._env.step(action)
+        success = bool(info.get("success", 0))
+        return self._key(), float(success), success
+
+    def expert_action(self) -> np.ndarray:
+        return np.asarray(self.envs[self.index].expert_policy.get_action(self.obs), dtype=np.float64)
+
+
 def make_task(name: str, expert: str | None = None, key: str = "absolute") -> StateTask:
+    if name.startswith("metaworld/"):
+        return MetaWorldTask(name)
     if name == "pusht":
         return PushTTask(expert or "feedback", key=key)
     if name == "aloha_transfer_cube":

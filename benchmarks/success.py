@@ -41,6 +41,7 @@ import shutil
 import sys
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 from lerobot_class.policies.class_mlp.configuration_class_mlp import ENCODER_FIELDS
@@ -100,6 +101,12 @@ class Scale:
 PAPER_K = {"pusht": 0.015}  # pair_quantile per task family; 0.025 otherwise
 PAPER_TAU = {"pusht": (0.001, 0.002)}  # tau_nn (fixed, heterogeneous); (0.01, 0.02) otherwise
 
+# MetaWorld: one encoder and one bank over several MT10 tasks (one dataset, each episode tagged with its task),
+# evaluated per task by lerobot-eval. Three tasks at the cpu scale, a budget of ~25 min on 2 cores for recording,
+# training and evaluating class_knn, knn_random and the oracle: reach (no object), push (an object to a goal) and
+# drawer-close (an articulated object), whose scripted policies succeed 50/50 within 80 steps (docs/metaworld.md).
+METAWORLD_TASKS = "reach-v3,push-v3,drawer-close-v3"
+
 # task name -> (recording task, variant, lerobot-eval env args)
 TASKS = {
     "pusht": (
@@ -112,10 +119,18 @@ TASKS = {
     "aloha_dyn_cam": ("aloha_transfer_cube", "dyn_cam", ["--env.type=aloha_dyn_cam"]),
     "fetch_push": ("fetch_push", None, ["--env.type=fetch_push"]),
     "fetch_push_dyn_cam": ("fetch_push", "dyn_cam", ["--env.type=fetch_push_dyn_cam"]),
-}
+    "metaworld": (f"metaworld/{METAWORLD_TASKS}", None, ["--env.type=metaworld_fast", f"--env.task={METAWORLD_TASKS}"]),
+    "metaworld_dyn_cam": (f"metaworld/{METAWORLD_TASKS}", "dyn_cam",
+                          ["--env.type=metaworld_dyn_cam", f"--env.task={METAWORLD_TASKS}"]),
+}  # fmt: skip
 # The paper's heterogeneous setting of each fixed task (`--setting heterogeneous`): demonstrations recorded with a
 # fresh camera path or colours per episode, evaluated on seeds whose draws were never recorded.
-HETEROGENEOUS = {"pusht": "pusht_rand_color", "aloha": "aloha_dyn_cam", "fetch_push": "fetch_push_dyn_cam"}
+HETEROGENEOUS = {
+    "pusht": "pusht_rand_color",
+    "aloha": "aloha_dyn_cam",
+    "fetch_push": "fetch_push_dyn_cam",
+    "metaworld": "metaworld_dyn_cam",
+}
 SETTINGS = ("fixed", "heterogeneous", "both")
 ALL_METHODS = ("class_knn", "knn_random", "knn_imagenet", "class_dp", "dp", "class_mlp", "mlp", "dp_5x", "mlp_5x",
                "oracle")  # fmt: skip
@@ -146,27 +161,38 @@ SCALES = {
     ),
     "cpu": Scale(
         tasks=("aloha", "pusht"), methods=("class_knn", "knn_random", "oracle", "dp"), seeds=(0,),
-        episodes={"aloha": 50, "pusht": 206, "fetch_push": 100}, steps=2000, dp_steps=0, evals=2, eval_episodes=50,
-        batch_size=64, image={"aloha": [72, 96], "pusht": [64, 64], "fetch_push": [56, 56]}, keypoints=32,
+        episodes={"aloha": 50, "pusht": 206, "fetch_push": 100, "metaworld": 150}, steps=2000, dp_steps=0, evals=2, eval_episodes=50,
+        batch_size=64, image={"aloha": [72, 96], "pusht": [64, 64], "fetch_push": [56, 56], "metaworld": [64, 64]},
+        keypoints=32,
         dp_down_dims=[64, 128, 256],
-        dp_inference_steps=10, record_image={"aloha": (120, 160)}, video=False, render={"aloha": FLAT_RENDER},
+        dp_inference_steps=10, record_image={"aloha": (120, 160), "metaworld": (64, 64)}, video=False,
+        render={"aloha": FLAT_RENDER, "metaworld": FLAT_RENDER},
+        # MetaWorld: 150 steps (2x its experts' longest success here) instead of LeRobot's 500 bounds a failed
+        # evaluation episode's cost; flat 64x64 frames step ~7x as fast as the stock 480x480 ones.
+        max_episode_steps={"metaworld": 150},
         knn_args={"aloha": ("--policy.use_state_in_keys=false", "--policy.resnet_stages=2"),
                   "pusht": ("--policy.pair_memory_size=4096", "--policy.resnet_stages=3"),
                   "fetch_push": FETCH_KNN_ARGS}, k_nn={"pusht": 1},
         tau_nn={"aloha": 0.0025}, curve_eval_episodes=10, dp_equal_time=True,
         family_overrides={"aloha": {"steps": 3000, "evals": 1}, "pusht": {"steps": 6000, "batch_size": 128},
-                          "fetch_push": {"steps": 1200, "batch_size": 32, "evals": 1}},
+                          "fetch_push": {"steps": 1200, "batch_size": 32, "evals": 1},
+                          # 3 tasks x 50 demos, 20 evaluation episodes per task (lerobot-eval's n_episodes is per task)
+                          "metaworld": {"steps": 1500, "evals": 1, "eval_episodes": 20,
+                                        "methods": ("class_knn", "knn_random", "oracle")}},
     ),
     "gpu-full": Scale(
         tasks=tuple(TASKS), methods=ALL_METHODS, seeds=(0, 1, 2),
-        episodes={"pusht": 206, "aloha": 100, "fetch_push": 100}, steps=50_000, dp_steps=100_000, evals=10,
+        episodes={"pusht": 206, "aloha": 100, "fetch_push": 100, "metaworld": 500}, steps=50_000, dp_steps=100_000, evals=10,
         eval_episodes=50, batch_size=160, image=None, keypoints=32, dp_down_dims=None, dp_inference_steps=16,
         device="cuda",
     ),
     "tiny": Scale(
-        tasks=("pusht",), methods=("class_knn", "knn_random", "class_dp", "oracle"), seeds=(0,), episodes={"pusht": 2},
-        steps=2, dp_steps=2, evals=1, eval_episodes=1, batch_size=8, image=[48, 48], keypoints=8,
-        dp_down_dims=[16, 32, 64], dp_inference_steps=2, max_episode_steps={"pusht": 8}, driver="random",
+        tasks=("pusht",), methods=("class_knn", "knn_random", "class_dp", "oracle"), seeds=(0,),
+        episodes={"pusht": 2, "metaworld": 2}, steps=2, dp_steps=2, evals=1, eval_episodes=1, batch_size=8,
+        image=[48, 48], keypoints=8, dp_down_dims=[16, 32, 64], dp_inference_steps=2,
+        max_episode_steps={"pusht": 8, "metaworld": 8}, driver="random",
+        # `--tiny --tasks metaworld`: 2 random-walk episodes of 8 steps at 48x48 flat, 1 episode per task.
+        record_image={"metaworld": (48, 48)}, render={"metaworld": FLAT_RENDER},
     ),
 }  # fmt: skip
 
@@ -219,9 +245,11 @@ def dataset_for(task: str, scale: Scale, out: Path, mirror: bool = False) -> tup
     return f"{repo_id}_mirror", mirror_root
 
 
-def oracle(task: str, scale: Scale, seed: int, mirror: bool = False) -> tuple[float, float]:
+def oracle(task: str, scale: Scale, seed: int, mirror: bool = False,
+           per_task: dict[str, tuple[float, float]] | None = None) -> tuple[float, float]:  # fmt: skip
     """(success %, mean best reward) of the state-key kNN on the demonstrations the image methods train on
-    (with `mirror`, also on their Push-T mirror twins, as the image methods then are)."""
+    (with `mirror`, also on their Push-T mirror twins, as the image methods then are). A multi-task MetaWorld
+    bank is evaluated per task, on each task's evaluation seeds as lerobot-eval runs them, into `per_task`."""
     sys.path.insert(0, str(Path(__file__).parent))
     import imitability
 
@@ -232,15 +260,21 @@ def oracle(task: str, scale: Scale, seed: int, mirror: bool = False) -> tuple[fl
     if mirror:
         demos = demos.with_mirror_twins(state_task)
     bank = imitability.OracleBank.build(demos, chunk=16)
-    rate, best = imitability.evaluate_oracle(
-        state_task,
-        bank,
-        scale.eval_episodes,
-        k=scale.k_nn.get(family, 64),
-        tau=scale.tau_for(family),
-        n_action_steps=16,
-        first_seed=EVAL_SEED + seed,
-    )
+    evaluate_one = partial(imitability.evaluate_oracle, state_task, bank, scale.eval_episodes,
+                           k=scale.k_nn.get(family, 64), tau=scale.tau_for(family), n_action_steps=16,
+                           first_seed=EVAL_SEED + seed)  # fmt: skip
+    if isinstance(state_task, imitability.MetaWorldTask):
+        # lerobot-eval's horizon
+        state_task.max_steps = scale.max_episode_steps.get(family, state_task.max_steps)
+        results = {}
+        for name in state_task.tasks:
+            state_task.eval_task = name
+            results[name] = evaluate_one()
+        if per_task is not None:
+            per_task.update({name: (100.0 * r, b) for name, (r, b) in results.items()})
+        rate, best = (sum(r[i] for r in results.values()) / len(results) for i in (0, 1))
+    else:
+        rate, best = evaluate_one()
     return 100.0 * rate, best * state_task.reward_scale  # in the env's reward units, as lerobot-eval reports
 
 
@@ -350,6 +384,15 @@ def env_flags(task: str, scale: Scale) -> list[str]:
     return flags + [f"--env.{k}={v}" for k, v in scale.render.get(family, {}).items()]
 
 
+def per_task_rows(eval_dir: Path, row: dict) -> list[dict]:
+    """`row` per task of a multi-task env (`<task>:<env task>`), from lerobot-eval's per-group results."""
+    groups = json.loads((eval_dir / "eval_info.json").read_text()).get("per_group", {})
+    if len(groups) < 2:
+        return []
+    return [{**row, "task": f"{row['task']}:{name}", "success": float(g["pc_success"]),
+             "max_reward": float(g["avg_max_reward"])} for name, g in groups.items()]  # fmt: skip
+
+
 def evaluate(ckpt: Path, task: str, scale: Scale, seed: int, out: Path, log: Path,
              episodes: int | None = None) -> tuple[float, float]:  # fmt: skip
     """(success %, mean over episodes of the episode's max reward: Push-T's best goal coverage)."""
@@ -428,7 +471,8 @@ def scale_from_args(args: argparse.Namespace) -> Scale:
     }
     given = {k: v for k, v in overrides.items() if v is not None}
     family_overrides = {
-        f: {k: v for k, v in o.items() if k not in given} for f, o in scale.family_overrides.items()
+        f: {k: v for k, v in o.items() if k not in given and not (k == "methods" and args.methods)}
+        for f, o in scale.family_overrides.items()
     }
     scale = replace(scale, **given, family_overrides=family_overrides)  # the command line beats the scale
     if args.render is not None:
@@ -463,10 +507,13 @@ def main(argv: list[str] | None = None) -> int:
             encoder, knn_seconds, knn_train_s, head_steps = None, args.dp_seconds, 0.0, None
             for method in scale.methods:
                 if method == "oracle":
-                    succ, reward = oracle(task, scale, seed, args.mirror)
+                    per_task: dict[str, tuple[float, float]] = {}
+                    succ, reward = oracle(task, scale, seed, args.mirror, per_task)
                     note = "state keys (imitability.py)" + ("; mirror twins" if args.mirror else "")
                     rows.append({"task": task, "method": method, "seed": seed, "step": 0, "success": succ,
                                  "max_reward": reward, "train_min": 0.0, "note": note})  # fmt: skip
+                    rows += [{**rows[-1], "task": f"{task}:{name}", "success": s, "max_reward": r}
+                             for name, (s, r) in per_task.items()]  # fmt: skip
                     write_outputs(rows, scale, out, time.time() - t0)
                     continue
                 if method == "knn_imagenet" and weights == "null":
@@ -519,6 +566,7 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append({"task": task, "method": method, "seed": seed, "step": int(ck.name),
                                  "success": succ, "max_reward": reward, "train_min": train_min,
                                  "note": note})  # fmt: skip
+                    rows += per_task_rows(run_dir / f"eval_{ck.name}", rows[-1])
                 if method == "class_knn":
                     from lerobot_class.export import export_encoder
 

@@ -353,8 +353,13 @@ DRIVERS = ("expert", "random")
 
 def get_task(name: str, variant: str | None = None) -> TaskSpec:
     """The task spec; unknown task or variant names raise an error listing the valid ones."""
+    # `metaworld/<task or group>[,<task>...]`: MetaWorld's scripted policies (demos/metaworld_expert.py)
+    if name.startswith("metaworld/"):
+        from .metaworld_expert import metaworld_task
+
+        return metaworld_task(name, variant)
     if name not in TASKS:
-        raise ValueError(f"Unknown task {name!r}; valid tasks: {sorted(TASKS)}.")
+        raise ValueError(f"Unknown task {name!r}; valid tasks: {sorted(TASKS)} or metaworld/<task>.")
     if variant is not None and variant not in VARIANTS.get(name, ()):
         raise ValueError(
             f"Unknown variant {variant!r} for {name}; valid variants: {list(VARIANTS.get(name, ()))}."
@@ -614,7 +619,7 @@ def save_episode(dataset, frames: list[dict[str, np.ndarray]], task: str) -> Non
     """Add and save one whole episode; on failure (e.g. a full disk) its partial buffer is discarded."""
     try:
         for frame in frames:
-            dataset.add_frame({**frame, "task": task})
+            dataset.add_frame({"task": task, **frame})  # a frame's own task (multi-task MetaWorld) wins
         dataset.save_episode()
     except BaseException:
         dataset.clear_episode_buffer()
@@ -926,7 +931,7 @@ def dataset_card_kwargs(repo_id: str, spec: TaskSpec, state: RecordState, report
         else (f"lerobot_class scripted {spec.name} expert")
     )
     variant_flag = " --variant=" + state.variant if state.variant else ""
-    description = f"""Recorded with `lerobot-class record --task={spec.name}{variant_flag} --seed={state.seed} \
+    description = f"""Recorded with `lerobot-class record --task={state.task}{variant_flag} --seed={state.seed} \
 --dataset.num_episodes={state.recorded}` (lerobot_policy_class), for CLASS (Contrastive Learning via Action Sequence \
 Supervision).
 

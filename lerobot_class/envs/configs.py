@@ -7,6 +7,8 @@
 | `aloha_dyn_cam`    | Aloha transfer cube, top view rotating per step (paper Dyn-Cam)         |
 | `fetch_push`       | gymnasium-robotics FetchPush, 96x96 image (the `robotics` extra)        |
 | `fetch_push_dyn_cam` | FetchPush, camera moving on a sphere around the table (Dyn-Cam)       |
+| `metaworld_fast`   | LeRobot's MetaWorld (`--env.task` list), corner2 rendered at any size    |
+| `metaworld_dyn_cam` | the same, corner2 moving on a sphere around the table (Dyn-Cam)        |
 
 Both Aloha types render `top` directly at `--env.observation_height` x `--env.observation_width`
 (default 480x640, e.g. 120x160 for CPU runs) and their policy features follow that size;
@@ -20,7 +22,7 @@ import importlib
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.envs.configs import AlohaEnv, EnvConfig, PushtEnv
+from lerobot.envs.configs import AlohaEnv, EnvConfig, MetaworldEnv, PushtEnv, _make_vec_env_cls
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 
 _PACKAGE = "lerobot_class.envs.registration"  # importing it registers the gym ids
@@ -155,3 +157,54 @@ class FetchPushDynCamEnv(FetchPushEnv):
     @staticmethod
     def gym_ids() -> dict[str, str]:
         return {"FetchPush-v4": "lerobot_class/FetchPushImageDynCam-v0"}
+
+
+@EnvConfig.register_subclass("metaworld_fast")
+@dataclass
+class MetaworldFastEnv(MetaworldEnv):
+    """LeRobot's `metaworld` env (same tasks, task lists, physics, success and per-task eval results) rendering
+    corner2 directly at `observation_height` x `observation_width` (stock 480x480; e.g. 96x96 on a CPU)."""
+
+    task: str = "push-v3"
+    # The horizon LeRobot's MetaWorld env really runs (its `_max_episode_steps`; the stock config's 400 is unread).
+    episode_length: int = 500
+    observation_height: int = 480
+    observation_width: int = 480
+    # None: the fixed corner2 camera; "dyn_cam": corner2 moving on a sphere around the table (paper Dyn-Cam).
+    camera: str | None = None
+    # Render-only settings (None: stock; 0: no shadows / no anti-aliasing, ~3x faster on a CPU, flatter look).
+    shadow_size: int | None = None
+    multisamples: int | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        shape = (self.observation_height, self.observation_width, 3)
+        for key in ("top", "pixels/top"):
+            if key in self.features:
+                self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+
+    @property
+    def gym_kwargs(self) -> dict:
+        render = {"shadow_size": self.shadow_size, "multisamples": self.multisamples}
+        return {
+            **super().gym_kwargs,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
+            "episode_length": self.episode_length,
+            "camera": self.camera,
+            **{k: v for k, v in render.items() if v is not None},
+        }
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False):
+        from .metaworld_fast import create_fast_metaworld_envs
+
+        env_cls = _make_vec_env_cls(use_async_envs, n_envs)
+        return create_fast_metaworld_envs(self.task, n_envs, self.gym_kwargs, env_cls)
+
+
+@EnvConfig.register_subclass("metaworld_dyn_cam")
+@dataclass
+class MetaworldDynCamEnv(MetaworldFastEnv):
+    """`metaworld_fast` seen by corner2 moving on a sphere around the table (paper Dyn-Cam, Appendix E)."""
+
+    camera: str | None = "dyn_cam"

@@ -10,6 +10,8 @@ from .fetch import register_fetch_envs
 
 PUSHT_RAND_COLOR_ID = "lerobot_class/PushTRandColor-v0"
 ALOHA_DYN_CAM_ID = "lerobot_class/AlohaTransferCubeDynCam-v0"
+METAWORLD_FAST_ID = "lerobot_class/MetaworldFast-v0"  # kwargs: task="push-v3", observation_height, ...
+METAWORLD_DYN_CAM_ID = "lerobot_class/MetaworldDynCam-v0"
 
 
 def make_pusht_rand_color(**kwargs: Any) -> gym.Env:
@@ -42,6 +44,15 @@ def register_envs() -> None:
     ):
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point=entry)
+    for env_id, camera in ((METAWORLD_FAST_ID, None), (METAWORLD_DYN_CAM_ID, "dyn_cam")):
+        if env_id not in gym.registry:  # metaworld itself is imported only when one is made
+            gym.register(
+                id=env_id,
+                entry_point="lerobot_class.envs.metaworld_fast:make_metaworld_env",
+                kwargs={"camera": camera},
+                disable_env_checker=True,
+                order_enforce=False,
+            )
     register_fetch_envs()  # gymnasium-robotics itself is imported only when a Fetch env is made
 
 
