@@ -35,7 +35,6 @@ import csv
 import json
 import logging
 import os
-import platform
 import re
 import shutil
 import sys
@@ -43,6 +42,8 @@ import time
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
+
+from common import machine
 
 from lerobot_class.policies.class_mlp.configuration_class_mlp import ENCODER_FIELDS
 from lerobot_class.quickstart import PRESETS
@@ -250,7 +251,6 @@ def oracle(task: str, scale: Scale, seed: int, mirror: bool = False,
     """(success %, mean best reward) of the state-key kNN on the demonstrations the image methods train on
     (with `mirror`, also on their Push-T mirror twins, as the image methods then are). A multi-task MetaWorld
     bank is evaluated per task, on each task's evaluation seeds as lerobot-eval runs them, into `per_task`."""
-    sys.path.insert(0, str(Path(__file__).parent))
     import imitability
 
     family = _family(task)
@@ -613,12 +613,16 @@ def write_outputs(
         writer.writeheader()
         writer.writerows(rows)
     summary = summarize(rows)
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, device {scale.device}"
+    families = sorted({_family(r["task"].split(":")[0]) for r in rows}) or ["?"]
+    episodes = ", ".join(
+        f"{f} {scale.for_family(f).eval_episodes}" + (" per task" if f == "metaworld" else "")
+        for f in families
+    )
     lines = [
         f"Success rate (%), max over evaluation points / final, and the final checkpoint's mean per-episode max reward "
-        f"(Push-T: best goal coverage); {scale.eval_episodes} episodes at the final "
-        f"checkpoint ({scale.curve_eval_episodes or scale.eval_episodes} at the earlier ones), "
-        f"{len(scale.seeds)} seed(s); {machine}; {seconds / 60:.1f} min"
+        f"(Push-T: best goal coverage); episodes at the final checkpoint: {episodes} "
+        f"({scale.curve_eval_episodes or scale.eval_episodes} at the earlier ones), "
+        f"{len(scale.seeds)} seed(s); {machine()}, device {scale.device}; {seconds / 60:.1f} min"
         + (
             " (" + ", ".join(f"{t} {m:.0f} min" for t, m in task_minutes.items()) + ")."
             if task_minutes
