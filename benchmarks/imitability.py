@@ -153,7 +153,7 @@ class PushTTask(StateTask):
     def reset(self, seed: int) -> np.ndarray:
         self.env.reset(seed=seed)
         if self.markov_expert:
-            from lerobot_class.demos.record import pusht_state_expert
+            from lerobot_class.demos.tasks import pusht_state_expert
 
             self.expert = pusht_state_expert(self.expert_name)
         else:

@@ -54,9 +54,10 @@ class RecordConfig:
     """Record scripted demonstrations of a task into a LeRobotDataset (v3), resumable after a kill."""
 
     dataset: RecordDatasetArgs = field(default_factory=RecordDatasetArgs)
-    # Task: pusht, aloha_transfer_cube or fetch_push.
+    # Task: pusht, aloha_transfer_cube, fetch_push, or metaworld/<task> (MetaWorld's scripted policy, e.g.
+    # metaworld/push-v3; a comma list metaworld/reach-v3,push-v3, or a group: metaworld/mt10, metaworld/easy).
     task: str = "pusht"
-    # Heterogeneous variant of the task: rand_color (pusht) or dyn_cam (aloha_transfer_cube, fetch_push).
+    # Heterogeneous variant of the task: rand_color (pusht) or dyn_cam (aloha_transfer_cube, fetch_push, metaworld).
     variant: str | None = None
     # expert (pusht: the smooth expert), random (smoke-test data), or a task's other driver
     # (pusht: smooth_dart, planner, feedback, feedback_dart).
@@ -278,7 +279,8 @@ def save_policy_atomically(policy, directory: Path, *processors) -> None:
 
 # ------------------------------------------------------------------------------------------- commands
 def run_record(cfg: RecordConfig) -> int:
-    from .demos.record import get_task, record  # noqa: PLC0415 (simulators load only for this command)
+    from .demos.record import record  # noqa: PLC0415 (simulators load only for this command)
+    from .demos.tasks import get_task  # noqa: PLC0415
 
     spec = get_task(cfg.task, cfg.variant)
     repo_id = cfg.dataset.repo_id or f"local/{spec.name}{'_' + cfg.variant if cfg.variant else ''}"

@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..envs.metaworld_fast import CAMERAS, FPS, MAX_STEPS, STOCK_IMAGE_SIZE, resolve_tasks
-from .record import Driver, TaskSpec
+from .tasks import Driver, TaskSpec
 
 logger = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ gym_pusht's goal T sits at (256, 256) at 45 degrees, so its stem lies on the are
 reflection (x, y) -> (512 - y, 512 - x) maps onto themselves the goal, the T (symmetric about its stem), the
 square arena (to one pixel) and the frictionless, mass-symmetric physics; a block at angle theta goes to
 pi/2 - theta. A reflected demonstration is therefore one the task could have produced: replayed from the
-reflected start, its reflected actions push the block to the same coverage (tests/test_pusht_mirror.py).
+reflected start, its reflected actions push the block to the same coverage (tests/envs_and_demos/test_pusht_mirror.py).
 
 Doubling demonstrations this way widens what a kNN bank covers, for any learner, without new recordings;
 `benchmarks/imitability.py --mirror` measures what it buys the state oracle. The dataset transform works on

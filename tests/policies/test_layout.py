@@ -82,7 +82,7 @@ def test_no_import_cycles():
     graph = {
         k: {m for m in v if not k.startswith(m + ".") and m != "lerobot_class"} for k, v in graph.items()
     }
-    assert graph["lerobot_class.demos.record"] >= {"lerobot_class.demos.fetch_expert"}  # the graph is read
+    assert graph["lerobot_class.demos.tasks"] >= {"lerobot_class.demos.fetch_expert"}  # the graph is read
     assert _cycles(graph) == []
 
 
