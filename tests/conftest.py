@@ -13,7 +13,10 @@ _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 os.environ.setdefault("OMP_NUM_THREADS", str(max(1, _cores // _workers)))
 
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -110,3 +113,28 @@ def trained(pusht_dataset, pusht_meta, tmp_path_factory):
     for processor in make_class_knn_pre_post_processors(policy.config, pusht_meta.stats):
         processor.save_pretrained(out_dir)  # as lerobot-train's checkpoints hold them
     return policy, batch, loss, out, out_dir
+
+
+# ------------------------------------------------------------------ the real entry points
+BIN = Path(sys.executable).parent
+
+
+def run(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
+    # The environment is read at call time: conftest's session fixture points TMPDIR at pytest's tmp.
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return proc
+
+
+def train(repo_id: str, root: Path, out: Path, *extra: str, with_output: bool = False):
+    proc = run([
+        str(BIN / "lerobot-train"), "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
+        "--policy.device=cpu", "--batch_size=8", "--steps=2", "--save_freq=2", "--num_workers=0",
+        f"--output_dir={out}", "--policy.pair_quantile=0.05", "--policy.k_nn=4",
+        "--policy.spatial_softmax_num_keypoints=8", *extra,
+    ])  # fmt: skip
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    assert (ckpt / "model.safetensors").exists()
+    return (ckpt, proc) if with_output else ckpt

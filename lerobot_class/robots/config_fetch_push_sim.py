@@ -7,7 +7,7 @@ from pathlib import Path
 
 from lerobot.robots.config import RobotConfig
 
-# The defaults repeat lerobot_class.envs.fetch's IMAGE_SIZE, FPS and MAX_STEPS (tests/test_robot.py checks them):
+# The defaults repeat lerobot_class.envs.fetch's IMAGE_SIZE, FPS and MAX_STEPS (tests/deployment/test_robot.py checks them):
 # importing that module here would load gymnasium at plugin registration.
 DEFAULT_SIM_ID = "fetch_push_sim"
 

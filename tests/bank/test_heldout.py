@@ -264,7 +264,7 @@ def test_disabled_with_fraction_zero(pusht_meta, tmp_path):
 
 @pytest.mark.slow
 def test_lerobot_train_writes_the_metric_at_every_checkpoint(pusht_dataset, tmp_path):
-    from test_e2e import BIN, run
+    from conftest import BIN, run
 
     repo_id, root = pusht_dataset
     out = tmp_path / "train"

@@ -3,23 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-BIN = Path(sys.executable).parent
-
-
-def run(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
-    # The environment is read at call time: conftest's session fixture points TMPDIR at pytest's tmp.
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "PYTHONWARNINGS": "ignore"}
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return proc
+from conftest import BIN, run, train
 
 
 def test_plugin_is_discovered_without_flags():
@@ -35,19 +24,6 @@ def test_plugin_is_discovered_without_flags():
     )
     out = run([sys.executable, "-c", code])
     assert out.stdout.strip().endswith("ClassKnnPolicy")
-
-
-def train(repo_id: str, root: Path, out: Path, *extra: str, with_output: bool = False):
-    proc = run([
-        str(BIN / "lerobot-train"), "--policy.type=class_knn", f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}", "--policy.push_to_hub=false", "--policy.pretrained_backbone_weights=null",
-        "--policy.device=cpu", "--batch_size=8", "--steps=2", "--save_freq=2", "--num_workers=0",
-        f"--output_dir={out}", "--policy.pair_quantile=0.05", "--policy.k_nn=4",
-        "--policy.spatial_softmax_num_keypoints=8", *extra,
-    ])  # fmt: skip
-    ckpt = out / "checkpoints" / "last" / "pretrained_model"
-    assert (ckpt / "model.safetensors").exists()
-    return (ckpt, proc) if with_output else ckpt
 
 
 # The env types the plugin adds: evaluated as on a machine with 3+ cores, where LeRobot's default

@@ -20,7 +20,7 @@ import pytest
 
 from lerobot_class import atomic
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _payload(version: int, size: int = 1 << 20) -> bytes:
@@ -249,7 +249,8 @@ def test_killed_before_the_first_episode_starts_again(tmp_path, uninterrupted):
 
 def test_root_that_cannot_be_resumed_gets_a_clear_error(tmp_path):
     """A root torn by the old recorder (sidecar counts episodes, meta/episodes never written): no Hub call."""
-    from lerobot_class.demos.record import SIDECAR, RecordingNotResumableError, record
+    from lerobot_class.demos.record import SIDECAR, record
+    from lerobot_class.demos.recovery import RecordingNotResumableError
 
     root = tmp_path / "rec"
     record("pusht", root=root, num_episodes=2, **KW)

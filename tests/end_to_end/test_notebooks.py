@@ -17,7 +17,7 @@ import pytest  # noqa: E402
 
 from lerobot_class import viz  # noqa: E402
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 @pytest.fixture(autouse=True)

@@ -286,7 +286,7 @@ def test_aloha_render_benchmark_quick(tmp_path):
     import sys
     from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "aloha_render.py"
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "aloha_render.py"
     out = tmp_path / "aloha_render.md"
     proc = subprocess.run([sys.executable, str(script), "--quick", f"--out={out}"], capture_output=True,
                           text=True, timeout=600)  # fmt: skip

@@ -163,7 +163,7 @@ def test_gym_and_recorder_registration(dyn_env):
             ref, *_ = dyn_env.step(action)
     finally:
         made.close()
-    from lerobot_class.demos.record import get_task
+    from lerobot_class.demos.tasks import get_task
 
     spec = get_task("fetch_push", "dyn_cam")
     assert spec.max_steps == fetch.MAX_STEPS

@@ -29,7 +29,7 @@ def two_task_dataset(tmp_path_factory):
 
 
 def test_unknown_task_lists_valid_names():
-    from lerobot_class.demos.record import get_task
+    from lerobot_class.demos.tasks import get_task
 
     with pytest.raises(ValueError, match=r"Unknown MetaWorld task 'pushh-v3'.*valid tasks: \[.*'push-v3'"):
         get_task("metaworld/pushh-v3")
@@ -166,7 +166,7 @@ def test_train_then_eval_round_trip(two_task_dataset, tmp_path):
     both tasks: per-task results as LeRobot's multi-task evaluation reports them."""
     import json
 
-    from test_e2e import BIN, run, train
+    from conftest import BIN, run, train
 
     repo_id, root, _ = two_task_dataset
     ckpt = train(repo_id, root, tmp_path / "train", "--policy.resize_shape=[48,48]")

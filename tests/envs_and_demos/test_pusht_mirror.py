@@ -20,9 +20,10 @@ from lerobot_class.demos.pusht_mirror import (  # noqa: E402
     mirror_image,
     mirror_points,
 )
-from lerobot_class.demos.record import pusht_state_expert, record  # noqa: E402
+from lerobot_class.demos.record import record  # noqa: E402
+from lerobot_class.demos.tasks import pusht_state_expert  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _set_state(env, agent, pose) -> None:

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_class.demos.record import PUSHT, get_task, record
+from lerobot_class.demos.record import record
+from lerobot_class.demos.tasks import PUSHT, get_task
 
 
 def test_recording_reloads_with_declared_features(pusht_dataset):

@@ -1,4 +1,4 @@
-"""Regenerate the golden artifacts of tests/test_golden.py. Run ONLY when a change of behaviour is intended.
+"""Regenerate the golden artifacts of tests/pairs/test_golden.py. Run ONLY when a change of behaviour is intended.
 
     OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1 python tests/golden/make_golden.py
 
@@ -8,7 +8,7 @@ Writes, under tests/golden/ (< 1 MB in all, committed):
   is built on that dataset, with its pre/post processors, as `lerobot-class bank` writes them;
 - actions.npz: query states and the action chunks the checkpoint returns for them (real units);
 - pairs.npz: the dataset's normalised actions and their DTW positives (i, j, distance, weight, threshold).
-A later change that alters class_knn's actions, its bank or the pair cache makes tests/test_golden.py fail;
+A later change that alters class_knn's actions, its bank or the pair cache makes tests/pairs/test_golden.py fail;
 if the change is intended, rerun this script, check the diff of the numbers it prints, and commit.
 """
 

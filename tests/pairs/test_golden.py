@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-GOLDEN = Path(__file__).parent / "golden"
+GOLDEN = Path(__file__).resolve().parents[1] / "golden"
 ATOL = 1e-5  # the acting path is fp32; exact pair indices, float64 distances to 1e-9
 
 

@@ -16,7 +16,7 @@ from aeon.distances import dtw_distance
 from lerobot_class.pairs import action_windows, find_positive_pairs
 from lerobot_class.pairs.online import OnlinePairs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "online_quality.py"
 
 

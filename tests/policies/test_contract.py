@@ -274,7 +274,7 @@ def test_diffusion_with_several_cameras():
 SCRIPT = """
 import sys
 import numpy as np, torch
-sys.path.insert(0, {tests!r})
+sys.path[:0] = [{tests!r}, {conftest!r}]
 from lerobot.utils.random_utils import set_seed
 from test_contract import dp_config, knn_config, observation
 from lerobot_class.policies.class_diffusion.modeling_class_diffusion import ClassDiffusionPolicy
@@ -289,7 +289,7 @@ np.savez(sys.argv[2], knn=knn.embed(obs).numpy(), dp=dp.select_action(obs).numpy
 
 def test_same_seed_same_outputs_across_processes(tmp_path):
     """Two fresh interpreters with the same seed build and act identically; another seed differs."""
-    code = SCRIPT.format(tests=str(TESTS))
+    code = SCRIPT.format(tests=str(TESTS), conftest=str(TESTS.parent))
     outs = {}
     for name, seed in (("a", 0), ("b", 0), ("c", 1)):
         path = tmp_path / f"{name}.npz"
