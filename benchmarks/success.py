@@ -442,6 +442,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="Push-T: every method learns from the demonstrations and their mirror twins")  # fmt: skip
     parser.add_argument("--dp-seconds", type=float, default=None,
                         help="DP's wall-clock training budget (default: the time class_knn took in this run)")  # fmt: skip
+    parser.add_argument("--head-steps", type=int, default=None,
+                        help="steps of every parametric head (x5 for the _5x rows; default: the scale's, or DP's at "
+                             "class_knn's wall clock)")  # fmt: skip
     parser.add_argument("--render", choices=sorted(RENDERS), default=None,
                         help="Aloha's renderer, recorded and evaluated alike: flat (no shadows, no anti-aliasing: "
                              "~4x the steps/s of software rendering) or stock (default: the scale's)")  # fmt: skip
@@ -504,7 +507,7 @@ def main(argv: list[str] | None = None) -> int:
         t_task = time.time()
         repo_id, root = dataset_for(task, scale, out, args.mirror)
         for seed in scale.seeds:
-            encoder, knn_seconds, knn_train_s, head_steps = None, args.dp_seconds, 0.0, None
+            encoder, knn_seconds, knn_train_s, head_steps = None, args.dp_seconds, 0.0, args.head_steps
             for method in scale.methods:
                 if method == "oracle":
                     per_task: dict[str, tuple[float, float]] = {}
@@ -543,7 +546,9 @@ def main(argv: list[str] | None = None) -> int:
                     run_scale = replace(scale, dp_steps=head_steps)
                     steps = head_steps * (FROM_SCRATCH_FACTOR if method.endswith("_5x") else 1)
                     note += f"{steps} head steps" + (
-                        f" (DP's in {knn_seconds / 60:.0f} min); " if scale.dp_equal_time else "; "
+                        f" (DP's in {knn_seconds / 60:.0f} min); "
+                        if scale.dp_equal_time and args.head_steps is None
+                        else "; "
                     )
                 if method.startswith("dp") and weights == "null":
                     note += "random init (ImageNet unavailable)"
