@@ -151,8 +151,7 @@ def test_dyn_cam_deterministic_per_seed_and_differs_across_seeds():
 
 def test_scripted_policies_succeed():
     """MetaWorld's own scripted policies (LeRobot's TASK_POLICY_MAPPING), physics only, on fresh seeds."""
-    sys.path.insert(0, str(Path(__file__).parent.parent / "benchmarks"))
-    import imitability
+    import imitability  # benchmarks/ (pytest's pythonpath)
 
     task = imitability.MetaWorldTask("metaworld/reach-v3,drawer-close-v3")
     demos = imitability.record_demos(task, 4, dart=0.0, seed=100)
@@ -190,7 +189,7 @@ def test_success_benchmark_tiny_metaworld(tmp_path):
     import csv
     import subprocess
 
-    root = Path(__file__).parent.parent
+    root = Path(__file__).resolve().parents[2]
     out = tmp_path / "out"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.run([sys.executable, str(root / "benchmarks" / "success.py"), "--tiny", "--tasks", "metaworld",

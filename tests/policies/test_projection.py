@@ -66,8 +66,9 @@ def test_an_exported_projection_round_trips_and_is_checked(projected_encoder, pu
         ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(folder)))
     fresh = ClassKnnPolicy(tiny_config(pusht_meta, encoder_path=str(folder), projection_dim=16))
     torch.testing.assert_close(fresh.encoder.rgb.out.weight, policy.ema.module.rgb.out.weight)
-    old = {k: v for k, v in meta["spec"].items() if k != "projection_dim"}  # exported before the field
-    assert EncoderSpec.from_json(old).projection_dim == 0
+    incomplete = {k: v for k, v in meta["spec"].items() if k != "projection_dim"}
+    with pytest.raises(ValueError, match=r"lacks \['projection_dim'\]"):
+        EncoderSpec.from_json(incomplete)
 
 
 def test_class_diffusion_takes_a_projection_of_its_own_width_only(projected_encoder, pusht_meta, tmp_path):
