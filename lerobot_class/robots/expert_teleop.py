@@ -16,6 +16,7 @@ import logging
 from typing import Any
 
 from lerobot.teleoperators.teleoperator import Teleoperator
+from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from ..demos.fetch_expert import FetchPushExpert
 from .config_expert_teleop import FetchPushExpertTeleopConfig
@@ -53,10 +54,9 @@ class FetchPushExpertTeleop(Teleoperator):
     def is_calibrated(self) -> bool:
         return True
 
+    @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
         """Nothing to open: the simulator is found at the first `get_action` (the robot may connect later)."""
-        if self._connected:
-            raise RuntimeError(f"{self} is already connected")
         self._connected = True
 
     def calibrate(self) -> None:
@@ -65,10 +65,9 @@ class FetchPushExpertTeleop(Teleoperator):
     def configure(self) -> None:
         """Nothing to configure."""
 
+    @check_if_not_connected
     def get_action(self) -> dict[str, Any]:
         """The expert's action for the simulator's current state (its phase restarts with each episode)."""
-        if not self._connected:
-            raise RuntimeError(f"{self} is not connected: call connect() first")
         sim = connected_sim(self.config.sim_id)
         episode = (id(sim), sim.episode_index)
         if episode != self._episode:
@@ -80,7 +79,6 @@ class FetchPushExpertTeleop(Teleoperator):
     def send_feedback(self, feedback: dict[str, Any]) -> None:
         """The expert takes no feedback."""
 
+    @check_if_not_connected
     def disconnect(self) -> None:
-        if not self._connected:
-            raise RuntimeError(f"{self} is not connected")
         self._connected = False

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 from lerobot.robots.robot import Robot
+from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from ..envs.fetch import ACTION_NAMES, STATE_NAMES, make_fetch_env
 from .config_fetch_push_sim import FetchPushSimConfig
@@ -97,10 +98,9 @@ class FetchPushSim(Robot):
         """The reset seed of the current episode."""
         return self.config.seed + self.episode_index
 
+    @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
         """Make the env and reset it with `config.seed` (episode 0)."""
-        if self.is_connected:
-            raise RuntimeError(f"{self} is already connected")
         if self.config.sim_id in _CONNECTED:
             raise RuntimeError(f"A fetch_push_sim with sim_id={self.config.sim_id!r} is already connected")
         render = {} if self.config.multisamples is None else {"multisamples": self.config.multisamples}
@@ -121,10 +121,6 @@ class FetchPushSim(Robot):
 
     def configure(self) -> None:
         """Nothing to configure in simulation."""
-
-    def _require_connected(self) -> None:
-        if not self.is_connected:
-            raise RuntimeError(f"{self} is not connected: call connect() first")
 
     def _begin_episode(self) -> None:
         obs, _ = self.env.reset(seed=self.seed)
@@ -158,16 +154,16 @@ class FetchPushSim(Robot):
         self.episode_index += 1
         self._begin_episode()
 
+    @check_if_not_connected
     def get_observation(self) -> dict[str, Any]:
-        self._require_connected()
         obs = self._obs
         state = {key: float(v) for key, v in zip(STATE_KEYS, obs["agent_pos"], strict=True)}
         return {**state, self.config.camera_key: obs["pixels"]}
 
+    @check_if_not_connected
     def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
         """Step the simulator once with the `.vel` action (clipped to [-1, 1]); see the module docstring for
         episode ends and the `.pos` "return to initial position" command."""
-        self._require_connected()
         if set(ACTION_KEYS) <= set(action):
             values = np.clip(np.array([action[k] for k in ACTION_KEYS], dtype=np.float32), -1.0, 1.0)
             sent = {k: float(v) for k, v in zip(ACTION_KEYS, values, strict=True)}
@@ -191,9 +187,9 @@ class FetchPushSim(Robot):
             return dict(action)
         raise ValueError(f"Unexpected action keys {sorted(action)}; expected {ACTION_KEYS}")
 
+    @check_if_not_connected
     def disconnect(self) -> None:
         """Close the env; an episode in progress is recorded as cut short."""
-        self._require_connected()
         if self.episode_step > 0 and not self.episode_done:
             self._finish_episode(complete=False)
         _CONNECTED.pop(self.config.sim_id, None)

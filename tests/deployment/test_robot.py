@@ -47,6 +47,7 @@ def test_configs_register_light_and_match_the_env():
 def test_robot_contract(tmp_path):
     """What LeRobot's loops rely on: features readable unconnected, observations and actions matching them,
     errors when not connected, and LeRobot's naming (`.pos` state, `.vel` actions) for the recorder's layout."""
+    from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
     from lerobot.utils.feature_utils import hw_to_dataset_features
 
     from lerobot_class.demos.fetch_expert import FEATURES
@@ -54,7 +55,7 @@ def test_robot_contract(tmp_path):
 
     robot = _robot(tmp_path)
     assert isinstance(robot, FetchPushSim) and not robot.is_connected and robot.is_calibrated
-    with pytest.raises(RuntimeError, match="not connected"):
+    with pytest.raises(DeviceNotConnectedError, match="not connected"):  # LeRobot's own errors
         robot.get_observation()
     # Shapes, dtypes and value order of the recorder's features (names carry LeRobot's suffixes).
     obs_ft = hw_to_dataset_features(robot.observation_features, "observation")
@@ -67,7 +68,7 @@ def test_robot_contract(tmp_path):
 
     robot.connect()
     try:
-        with pytest.raises(RuntimeError, match="already connected"):
+        with pytest.raises(DeviceAlreadyConnectedError, match="already connected"):
             robot.connect()
         obs = robot.get_observation()
         assert set(obs) == set(robot.observation_features)
