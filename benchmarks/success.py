@@ -532,9 +532,8 @@ def main(argv: list[str] | None = None) -> int:
                     raise RuntimeError(f"{method} needs class_knn earlier in --methods (its encoder).")
                 run_scale, note = scale, ("mirror twins; " if args.mirror else "")
                 if method in PARAMETRIC:
-                    if (
-                        head_steps is None
-                    ):  # every head the same steps: DP's at equal wall clock, or the scale's
+                    # Every head the same steps: --head-steps, DP's at equal wall clock, or the scale's.
+                    if head_steps is None:
                         head_steps = scale.dp_steps
                         if scale.dp_equal_time:
                             if knn_seconds is None:
