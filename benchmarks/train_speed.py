@@ -15,7 +15,7 @@ disc following smooth random 2-D target actions and a per-episode block.
 
     python benchmarks/train_speed.py                       # 96x96 and the 64x64 preset, batch 128
     python benchmarks/train_speed.py --preset 48 --quality-steps 0   # another preset size, speed only
-    python benchmarks/train_speed.py --quick --out t.md    # seconds, tiny images
+    python benchmarks/train_speed.py --quick --out t.md    # seconds, tiny images, the full size only
 """
 
 from __future__ import annotations
@@ -61,11 +61,12 @@ class Setting:
     eval_frames: int
     keypoints: int = 32
     device: str = "cpu"  # --device cuda: the same steps on the GPU (the CPU runs are unchanged)
+    time_preset: bool = True  # also time every variant at the preset's input size (quick: the full size only)
 
 
 FULL = Setting(96, 64, 12, 250, 128, 2, 16, 150, (0, 1), 512)
 # Quick: a ResNet-18 needs >= ~36 px crops for a 2x2 feature map (1x1 makes every keypoint the same).
-QUICK = Setting(48, 40, 2, 40, 16, 1, 2, 3, (0,), 32, keypoints=8)
+QUICK = Setting(48, 40, 2, 40, 16, 1, 2, 3, (0,), 32, keypoints=8, time_preset=False)
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -366,11 +367,8 @@ def run(setting: Setting, work: Path, threads: int) -> str:
     logger.info("dataset: %d frames in %.1f s", len(images), time.perf_counter() - t0)
     bf16_ok, why = bf16_autocast_support(setting.device)
     hw, preset = setting.image_hw, setting.preset_hw
-    runs = [
-        (label, variant, resize)
-        for label, resize in ((f"{hw}x{hw}", None), (f"{preset}x{preset} (preset)", preset))
-        for variant in VARIANTS
-    ]
+    sizes = [(f"{hw}x{hw}", None)] + [(f"{preset}x{preset} (preset)", preset)] * setting.time_preset
+    runs = [(label, variant, resize) for label, resize in sizes for variant in VARIANTS]
     logger.info("timing %d runs interleaved, %d steps each", len(runs), setting.steps)
     timed = time_variants(meta, frames, setting, runs)
     rows = [(label, variant, r) for (label, variant, _), r in zip(runs, timed, strict=True)]

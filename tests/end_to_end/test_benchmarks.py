@@ -193,17 +193,19 @@ def test_success_benchmark_tiny_heterogeneous(tmp_path):
 @pytest.mark.slow
 def test_success_benchmark_tiny(tmp_path):
     """The whole protocol at a tiny size, on Push-T doubled by its mirror twins (`--mirror`): every method reads
-    the doubled dataset, the oracle's bank holds the twins too, and the table says so."""
+    the doubled dataset, the oracle's bank holds the twins too, and the table says so. knn_random's kind of run
+    (a kNN at learning rate 0) is the tiny heterogeneous run's class_mlp_knn row."""
     out = tmp_path / "success"
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "success.py"), "--tiny", "--mirror",
-                           f"--out-dir={out}"], capture_output=True, text=True, timeout=1200)  # fmt: skip
+                           "--methods", "class_knn", "class_dp", "oracle", f"--out-dir={out}"],
+                          capture_output=True, text=True, timeout=1200)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     rows = list(csv.DictReader((out / "results.csv").open()))
-    assert {r["method"] for r in rows} == {"class_knn", "knn_random", "class_dp", "oracle"}
+    assert {r["method"] for r in rows} == {"class_knn", "class_dp", "oracle"}
     assert all("mirror twins" in r["note"] for r in rows)
     info = json.loads((out / "datasets" / "pusht_mirror" / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 4  # the tiny scale's 2 demonstrations and their twins
-    for method in ("class_knn", "knn_random", "class_dp"):
+    for method in ("class_knn", "class_dp"):
         cfg = (
             out
             / "runs"

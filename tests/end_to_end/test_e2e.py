@@ -83,8 +83,10 @@ def aloha_ckpt(aloha_dataset, tmp_path_factory):
     return ckpt
 
 
+# pusht_rand_color and fetch_push are evaluated by lerobot-eval in test_benchmarks' tiny heterogeneous run and the
+# quickstart test; here the env types no other test evaluates (the async workers included).
 @pytest.mark.slow
-@pytest.mark.parametrize("env_type", ["pusht", "pusht_rand_color"])
+@pytest.mark.parametrize("env_type", ["pusht"])
 def test_train_then_eval_pusht(pusht_ckpt, env_type, tmp_path):
     info = evaluate(pusht_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=10")
     overall = info["overall"]
@@ -232,7 +234,7 @@ def fetch_ckpt(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_type", ["fetch_push", "fetch_push_dyn_cam"])
+@pytest.mark.parametrize("env_type", ["fetch_push_dyn_cam"])
 def test_train_then_eval_fetch(fetch_ckpt, env_type, tmp_path):
     info = evaluate(fetch_ckpt, tmp_path / "eval", f"--env.type={env_type}", "--env.episode_length=5")
     assert info["per_group"][env_type]["n_episodes"] == info["overall"]["n_episodes"]

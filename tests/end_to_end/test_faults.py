@@ -291,11 +291,11 @@ def test_fault_commands_leave_no_temp_files():
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "scenario,trials", [("pairs", 2), ("export", 2), ("bank", 2), ("shard", 1), ("record", 2)]
+    "scenario,trials", [("pairs", 1), ("export", 2), ("bank", 1), ("shard", 1), ("record", 1)]
 )
 def test_killed_commands_recover(scenario, trials, tmp_path):
-    """Real subprocesses SIGKILLed at a seeded random moment, checked, re-run, checked: 2 trials of each, 1 of
-    `shard`, whose setup is 4 commands and each trial 4 more (`benchmarks/faults.py` runs 20 of each)."""
+    """Real subprocesses SIGKILLed at a seeded random moment, checked, re-run, checked: one trial of each, two of
+    `export`, whose second trial replaces an existing export (`benchmarks/faults.py` runs 20 of each)."""
     result = _faults().run_scenario(scenario, tmp_path, trials=trials, quick=True, seed=0)
     assert result.trials == trials
     assert result.lost == 0 and result.recovered == trials, result.notes
