@@ -163,13 +163,14 @@ SCALES = {
     "cpu": Scale(
         tasks=("aloha", "pusht"), methods=("class_knn", "knn_random", "oracle", "dp"), seeds=(0,),
         episodes={"aloha": 50, "pusht": 206, "fetch_push": 100, "metaworld": 150}, steps=2000, dp_steps=0, evals=2, eval_episodes=50,
-        batch_size=64, image={"aloha": [72, 96], "pusht": [64, 64], "fetch_push": [56, 56], "metaworld": [64, 64]},
+        batch_size=64, image={"aloha": [72, 96], "pusht": [64, 64], "fetch_push": [56, 56], "metaworld": [96, 96]},
         keypoints=32,
         dp_down_dims=[64, 128, 256],
-        dp_inference_steps=10, record_image={"aloha": (120, 160), "metaworld": (64, 64)}, video=False,
+        dp_inference_steps=10, record_image={"aloha": (120, 160), "metaworld": (96, 96)}, video=False,
         render={"aloha": FLAT_RENDER, "metaworld": FLAT_RENDER},
         # MetaWorld: 150 steps (2x its experts' longest success here) instead of LeRobot's 500 bounds a failed
-        # evaluation episode's cost; flat 64x64 frames step ~7x as fast as the stock 480x480 ones.
+        # evaluation episode's cost; flat 96x96 frames step ~7x as fast as the stock 480x480 ones, and show the
+        # 2 cm goal marker as 5-9 pixels (64x64: 2-3, at the edge of what a crop and noise leave).
         max_episode_steps={"metaworld": 150},
         knn_args={"aloha": ("--policy.use_state_in_keys=false", "--policy.resnet_stages=2"),
                   "pusht": ("--policy.pair_memory_size=4096", "--policy.resnet_stages=3"),
