@@ -367,7 +367,9 @@ def run(setting: Setting, work: Path, threads: int) -> str:
     logger.info("dataset: %d frames in %.1f s", len(images), time.perf_counter() - t0)
     bf16_ok, why = bf16_autocast_support(setting.device)
     hw, preset = setting.image_hw, setting.preset_hw
-    sizes = [(f"{hw}x{hw}", None)] + [(f"{preset}x{preset} (preset)", preset)] * setting.time_preset
+    sizes = [(f"{hw}x{hw}", None)]
+    if setting.time_preset:
+        sizes.append((f"{preset}x{preset} (preset)", preset))
     runs = [(label, variant, resize) for label, resize in sizes for variant in VARIANTS]
     logger.info("timing %d runs interleaved, %d steps each", len(runs), setting.steps)
     timed = time_variants(meta, frames, setting, runs)
